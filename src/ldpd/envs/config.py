@@ -1,0 +1,215 @@
+"""The environment's configuration: every number of the paper and its lineage is a key here.
+
+highway-env's convention is a flat dict merged over ``default_config()``; we keep that, but
+validate every key and value first so a typo fails at construction with the allowed values
+instead of being silently ignored.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+SCENARIOS = (1, 2)
+DENSITIES = ("easy", "medium", "hard")
+TERMINATE_ON = ("cav_crash", "any_crash", "never")
+OBS_BACKENDS = ("numpy", "highway")
+ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
+# The paper's names for the same five actions, in the same order.
+ACTION_LABELS = ("change left", "cruise", "change right", "speed up", "slow down")
+
+# IDM + MOBIL parameters of the HVs (reference.md section 1, lineage values). DISTANCE_WANTED is
+# highway-env's jam distance; the lineage wrote it as 5 m + vehicle length.
+HV_PARAMS = {
+    "ACC_MAX": 6.0,
+    "COMFORT_ACC_MAX": 3.0,
+    "COMFORT_ACC_MIN": -5.0,
+    "DISTANCE_WANTED": 10.0,
+    "TIME_WANTED": 1.5,
+    "DELTA": 4.0,
+    "POLITENESS": 0.0,
+    "LANE_CHANGE_MIN_ACC_GAIN": 0.1,
+    "LANE_CHANGE_MAX_BRAKING_IMPOSED": 9.0,
+    "LANE_CHANGE_DELAY": 1.0,
+}
+
+LDPD_DEFAULTS: dict[str, Any] = {
+    "scenario": 1,
+    "density": "easy",
+    # (CAV range, HV range), inclusive, drawn uniformly per episode.
+    "density_ranges": {
+        "easy": [[2, 4], [2, 4]],
+        "medium": [[4, 6], [4, 6]],
+        "hard": [[6, 8], [6, 8]],
+    },
+    "cav_range": None,  # overrides the density's CAV range when set, e.g. [3, 3]
+    "hv_range": None,
+    # Geometry (m): ramp straight, sine (converging), merge lane, after the merge.
+    "ends": [220.0, 100.0, 100.0, 100.0],
+    "lane_width": 4.0,
+    "sine_amplitude": 3.25,
+    "speed_limit": 20.0,
+    # Spawn slots (longitudinal x, m). Scenario 2's second main lane uses the ramp slots.
+    "spawn_main_x": [10.0, 50.0, 90.0, 130.0, 170.0, 210.0],
+    "spawn_ramp_x": [5.0, 45.0, 85.0, 125.0, 165.0, 205.0],
+    # Extra main-road slots, used only when an episode has more vehicles than the slots above
+    # (scenario 1 hard: up to 16 vehicles for 12 lineage slots).
+    "spawn_extra_x": [30.0, 70.0, 110.0, 150.0, 190.0, 230.0],
+    "spawn_noise": 1.5,
+    "initial_speed": [25.0, 27.0],
+    "vehicle_length": 5.0,
+    "vehicle_width": 2.0,
+    "hv_params": dict(HV_PARAMS),
+    "target_speeds": [10.0, 15.0, 20.0, 25.0, 30.0],
+    # Timing: 15 Hz physics, 5 Hz decisions, 20 s episodes = 100 decision steps.
+    "simulation_frequency": 15,
+    "policy_frequency": 5,
+    "duration": 20.0,
+    # Reward (paper eq. 2, lineage weights).
+    "collision_weight": 200.0,
+    "speed_weight": 1.0,
+    "headway_weight": 4.0,
+    "merge_weight": 4.0,
+    "speed_reward_range": [10.0, 30.0],
+    "headway_time": 1.2,
+    "headway_default": 60.0,
+    # Observation (paper eq. 1): ego row absolute, neighbours relative, sorted by distance.
+    "obs_vehicles": 5,
+    "perception_distance": 180.0,
+    "obs_scale": {"x": 150.0, "y": 12.0, "v": 45.0},
+    "obs_clip": False,
+    "observation_backend": "numpy",
+    # Episode end.
+    "terminate_on": "cav_crash",
+    "remove_exited": True,
+}
+
+# Keys of highway-env's AbstractEnv that stay meaningful here (rendering and the like).
+HIGHWAY_KEYS = {
+    "observation",
+    "action",
+    "other_vehicles_type",
+    "screen_width",
+    "screen_height",
+    "centering_position",
+    "scaling",
+    "show_trajectories",
+    "render_agent",
+    "offscreen_rendering",
+    "manual_control",
+    "real_time_rendering",
+    "neighbour_vehicles_connected_lanes",
+}
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message names the key and what is allowed."""
+
+
+def _num(cfg: dict, key: str, lo: float | None = None, strict: bool = False) -> None:
+    v = cfg[key]
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise ConfigError(f"{key}={v!r}: expected a number")
+    if lo is not None and (v <= lo if strict else v < lo):
+        raise ConfigError(f"{key}={v!r}: must be {'>' if strict else '>='} {lo}")
+
+
+def _range(key: str, v: Any) -> None:
+    ok = (
+        isinstance(v, (list, tuple))
+        and len(v) == 2
+        and all(isinstance(a, int) and not isinstance(a, bool) for a in v)
+        and 0 <= v[0] <= v[1]
+    )
+    if not ok:
+        raise ConfigError(f"{key}={v!r}: expected [min, max] integers with 0 <= min <= max")
+
+
+def validate_config(overrides: dict | None, base: dict | None = None) -> dict:
+    """Merge ``overrides`` over the defaults and check every key and value."""
+    cfg = copy.deepcopy(base if base is not None else LDPD_DEFAULTS)
+    for key, value in (overrides or {}).items():
+        if key not in LDPD_DEFAULTS and key not in HIGHWAY_KEYS:
+            allowed = ", ".join(sorted(LDPD_DEFAULTS))
+            raise ConfigError(f"unknown env config key {key!r}; allowed keys: {allowed}")
+        if key == "hv_params":
+            if not isinstance(value, dict):
+                raise ConfigError(f"hv_params={value!r}: expected a mapping")
+            for k in value:
+                if k not in HV_PARAMS:
+                    raise ConfigError(
+                        f"unknown hv_params key {k!r}; allowed: {', '.join(HV_PARAMS)}"
+                    )
+            cfg["hv_params"] = {**cfg.get("hv_params", HV_PARAMS), **value}
+        else:
+            cfg[key] = copy.deepcopy(value)
+
+    if cfg["scenario"] not in SCENARIOS or isinstance(cfg["scenario"], bool):
+        raise ConfigError(f"scenario={cfg['scenario']!r}: allowed values are 1, 2")
+    if cfg["density"] not in DENSITIES:
+        raise ConfigError(f"density={cfg['density']!r}: allowed values are {', '.join(DENSITIES)}")
+    ranges = cfg["density_ranges"]
+    if not isinstance(ranges, dict) or set(ranges) != set(DENSITIES):
+        raise ConfigError(f"density_ranges must map each of {', '.join(DENSITIES)} to [[cav], [hv]]")
+    for name, (cav, hv) in ranges.items():
+        _range(f"density_ranges.{name}.cav", cav)
+        _range(f"density_ranges.{name}.hv", hv)
+    for key in ("cav_range", "hv_range"):
+        if cfg[key] is not None:
+            _range(key, cfg[key])
+    if cav_range(cfg)[0] < 1:
+        raise ConfigError(f"cav_range={cav_range(cfg)}: at least one CAV is needed")
+    if cfg["terminate_on"] not in TERMINATE_ON:
+        raise ConfigError(
+            f"terminate_on={cfg['terminate_on']!r}: allowed values are {', '.join(TERMINATE_ON)}"
+        )
+    if cfg["observation_backend"] not in OBS_BACKENDS:
+        raise ConfigError(
+            f"observation_backend={cfg['observation_backend']!r}: allowed values are "
+            f"{', '.join(OBS_BACKENDS)}"
+        )
+    ends = cfg["ends"]
+    if not (isinstance(ends, (list, tuple)) and len(ends) == 4 and all(e > 0 for e in ends)):
+        raise ConfigError(f"ends={ends!r}: expected 4 positive lengths [ramp, sine, merge, after]")
+    for key in ("lane_width", "speed_limit", "vehicle_length", "vehicle_width", "duration",
+                "perception_distance", "headway_time", "headway_default"):
+        _num(cfg, key, 0, strict=True)
+    for key in ("sine_amplitude", "spawn_noise", "collision_weight", "speed_weight",
+                "headway_weight", "merge_weight"):
+        _num(cfg, key, 0)
+    for key in ("simulation_frequency", "policy_frequency", "obs_vehicles"):
+        v = cfg[key]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise ConfigError(f"{key}={v!r}: expected a positive integer")
+    if cfg["simulation_frequency"] % cfg["policy_frequency"]:
+        raise ConfigError(
+            f"simulation_frequency={cfg['simulation_frequency']} must be a multiple of "
+            f"policy_frequency={cfg['policy_frequency']}"
+        )
+    ts = cfg["target_speeds"]
+    if not (isinstance(ts, (list, tuple)) and len(ts) >= 2 and list(ts) == sorted(ts)):
+        raise ConfigError(f"target_speeds={ts!r}: expected at least 2 increasing speeds")
+    lo, hi = cfg["initial_speed"]
+    if not 0 <= lo <= hi:
+        raise ConfigError(f"initial_speed={cfg['initial_speed']!r}: expected [lo, hi], 0 <= lo <= hi")
+    scale = cfg["obs_scale"]
+    if not isinstance(scale, dict) or set(scale) != {"x", "y", "v"} or min(scale.values()) <= 0:
+        raise ConfigError(f"obs_scale={scale!r}: expected positive {{x, y, v}}")
+    return cfg
+
+
+def cav_range(cfg: dict) -> list[int]:
+    return list(cfg["cav_range"] or cfg["density_ranges"][cfg["density"]][0])
+
+
+def hv_range(cfg: dict) -> list[int]:
+    return list(cfg["hv_range"] or cfg["density_ranges"][cfg["density"]][1])
+
+
+def max_agents(cfg: dict) -> int:
+    """Agent slots: the density's maximum CAV count (fixed, so batches stack)."""
+    return cav_range(cfg)[1]
+
+
+def max_vehicles(cfg: dict) -> int:
+    return cav_range(cfg)[1] + hv_range(cfg)[1]

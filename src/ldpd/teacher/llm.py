@@ -1,0 +1,913 @@
+"""Robust, cached, budgeted LLM request layer on top of litellm.
+
+The ReAct planner and the driving tools talk to language models only through this module::
+
+    from ldpd.teacher.llm import LLMClient, LLMRequest
+
+    client = LLMClient("openai/qwen2.5-7b-instruct", api_base="http://127.0.0.1:8080/v1",
+                       cache_dir=".ldpd-cache/llm", timeout_s=20, num_retries=1, max_requests=5000)
+    [resp] = client.complete_many([LLMRequest(messages=[{"role": "user", "content": "hi"}], tag="cav3")])
+    if resp.ok:
+        print(resp.content, resp.tool_calls)
+    else:
+        print("failed:", resp.error)          # "timeout", "http_500", "budget", "replay_miss", ...
+    metrics.update(client.stats_dict(prefix="teacher/"))
+
+Guarantees:
+
+* ``complete_many`` is one concurrent round: all requests run at once (bounded by
+  ``concurrency``), results come back in request order, and it never raises because one request
+  failed; each failure is an ``LLMResponse`` with ``error`` set to a short category string.
+* Every real call is bounded: litellm's ``timeout`` is per attempt, so each call is also wrapped
+  in ``asyncio.wait_for(timeout_s * (num_retries + 1) + slack)``. ``num_retries`` is always
+  passed explicitly (litellm's own default would retry twice).
+* All litellm work runs on ONE private event loop in ONE daemon thread ("ldpd-llm-loop") shared
+  by every client in the process, so sync callers can call ``complete_many`` repeatedly from any
+  thread, no thread or loop is created per call, and litellm's cached HTTP clients stay bound to
+  a live loop. Async callers use ``await client.acomplete_many(...)``. ``shutdown()`` stops it
+  (it also runs at exit; the next call starts it again).
+* API keys are read from the environment at call time only (``api_key_env`` or the provider's
+  usual variable, which litellm reads itself); they are never stored on the client, in the cache,
+  the stats, logs or ``repr``.
+* litellm is imported lazily (first request, first ``LocalModel`` access), never when
+  ``ldpd.teacher.llm`` is imported, and ``LITELLM_LOCAL_MODEL_COST_MAP=True`` is set before that
+  import so litellm never tries to download its price map.
+
+In-process models (the ReAct "expert" planner) subclass :class:`LocalModel` and are registered
+with :func:`register_custom_provider`; ``model="<name>/<anything>"`` is then served in-process
+through the same client, cache, budget and counters. See docs/llm.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import atexit
+import concurrent.futures
+import json
+import logging
+import math
+import os
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from typing import TYPE_CHECKING, Any, Literal
+
+# Must precede every `import litellm` in this process (ours are all lazy, below).
+os.environ["LITELLM_LOCAL_MODEL_COST_MAP"] = "True"
+
+from ldpd.teacher.cache import DiskCache, cache_key  # noqa: E402  (no litellm inside)
+
+if TYPE_CHECKING:  # pragma: no cover
+    from litellm import CustomLLM
+
+    class LocalModel(CustomLLM):  # the real class is built lazily by __getattr__ below
+        run_in_thread: bool
+
+        def respond(self, messages: list[dict], tools: list[dict] | None) -> dict | str: ...
+        async def arespond(self, messages: list[dict], tools: list[dict] | None) -> dict | str: ...
+
+
+__all__ = [
+    "LLMClient",
+    "LLMRequest",
+    "LLMResponse",
+    "LLMStats",
+    "LocalModel",
+    "register_custom_provider",
+    "categorize_error",
+    "shutdown",
+]
+
+log = logging.getLogger(__name__)
+
+CacheMode = Literal["readwrite", "read", "replay", "off"]
+CACHE_MODES = ("readwrite", "read", "replay", "off")
+
+#: seconds added to ``timeout_s * (num_retries + 1)`` for the per-request asyncio guard
+GUARD_SLACK_S = 0.5
+
+# `extra` keys that do not change the answer and so are left out of the cache key.
+_TRANSPORT_KEYS = frozenset(
+    {"extra_headers", "headers", "api_version", "metadata", "user", "timeout", "stream_timeout", "drop_params"}
+)
+# Keys a caller may not smuggle in through `extra`.
+_FORBIDDEN_EXTRA = frozenset(
+    {"api_key", "model", "messages", "tools", "api_base", "base_url", "num_retries", "max_retries", "stream"}
+)
+# Providers reached through an OpenAI-compatible client that insists on *some* key even when the
+# server (llama.cpp, vLLM, the test fake) ignores it.
+_OPENAI_COMPATIBLE = frozenset({"openai", "text-completion-openai"})
+_DUMMY_KEY = "sk-no-key-required"
+
+
+# ---------------------------------------------------------------------------------------------
+# lazy litellm
+# ---------------------------------------------------------------------------------------------
+_litellm_mod: Any = None
+_litellm_lock = threading.Lock()
+
+
+def _litellm() -> Any:
+    """Import litellm once (lazily), quietly, with the local cost map."""
+    global _litellm_mod
+    if _litellm_mod is None:
+        with _litellm_lock:
+            if _litellm_mod is None:
+                os.environ["LITELLM_LOCAL_MODEL_COST_MAP"] = "True"
+                import litellm
+
+                litellm.suppress_debug_info = True  # no "Give Feedback / Get Help" banners
+                _litellm_mod = litellm
+    return _litellm_mod
+
+
+# ---------------------------------------------------------------------------------------------
+# data types
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class LLMRequest:
+    """One chat request. ``messages`` are OpenAI-format dicts; ``tools`` OpenAI function specs
+    (``{"type": "function", "function": {"name", "description", "parameters"}}``); ``tag`` is a
+    free label (e.g. ``"ep3/cav2/step17"``) echoed into the response and logs, not sent."""
+
+    messages: list[dict]
+    tools: list[dict] | None = None
+    tag: str = ""
+
+
+@dataclass
+class LLMResponse:
+    """Outcome of one request. ``error is None`` means success (``ok``).
+
+    ``tool_calls``: ``[{"id": str, "name": str, "arguments": dict | str}]`` — arguments are a
+    dict when the model produced a JSON object, else the raw string as received.
+    ``cost`` is in USD when litellm knows the model's price, else ``None`` (a cache hit reports
+    0.0 when the original price was known; the original is kept in the cache file).
+    ``latency_s`` is the wall time of the real call (or of the cache read when ``cached``).
+    ``error`` is a short category (see :func:`categorize_error`), never a traceback; ``detail``
+    is a short, key-redacted human message for logs.
+    """
+
+    content: str | None
+    tool_calls: list[dict]
+    prompt_tokens: int
+    completion_tokens: int
+    cost: float | None
+    latency_s: float
+    cached: bool
+    error: str | None
+    tag: str = ""
+    detail: str | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.error is None
+
+    def assistant_message(self) -> dict:
+        """This answer as an OpenAI assistant message, ready to append to the conversation
+        before the ``{"role": "tool", "tool_call_id": ..., "content": ...}`` results."""
+        msg: dict[str, Any] = {"role": "assistant", "content": self.content}
+        if self.tool_calls:
+            msg["tool_calls"] = [
+                {
+                    "id": tc["id"],
+                    "type": "function",
+                    "function": {
+                        "name": tc["name"],
+                        "arguments": tc["arguments"]
+                        if isinstance(tc["arguments"], str)
+                        else json.dumps(tc["arguments"], sort_keys=True),
+                    },
+                }
+                for tc in self.tool_calls
+            ]
+        return msg
+
+    @classmethod
+    def failure(cls, error: str, *, tag: str = "", latency_s: float = 0.0, detail: str | None = None) -> "LLMResponse":
+        return cls(None, [], 0, 0, None, latency_s, False, error, tag, detail)
+
+
+@dataclass
+class LLMStats:
+    """Counters of one client (cumulative until ``reset_stats``).
+
+    Tokens, cost and latency count real calls only (what the provider served); cache hits are
+    free and counted in ``cache_hits``.
+    """
+
+    calls: int = 0  # requests handed to the client (everything)
+    requests: int = 0  # real calls made (each may include litellm retries)
+    cache_hits: int = 0
+    errors: dict[str, int] = field(default_factory=dict)  # by category, incl. budget/replay_miss
+    timeouts: int = 0
+    budget_exhausted: int = 0  # requests refused because max_requests was reached
+    prompt_tokens: int = 0
+    completion_tokens: int = 0
+    cost: float = 0.0  # USD, sum over successful real calls whose price litellm knows
+    cost_unknown: int = 0  # successful real calls with no known price (cost not in `cost`)
+    latency_s: float = 0.0  # summed wall time of real calls
+
+    @property
+    def cost_complete(self) -> bool:
+        """True when every successful real call had a known price."""
+        return self.cost_unknown == 0
+
+    def to_dict(self, prefix: str = "") -> dict[str, float]:
+        flat: dict[str, float] = {}
+        for k, v in asdict(self).items():
+            if k == "errors":
+                continue
+            flat[prefix + k] = float(v) if isinstance(v, float) else int(v)
+        flat[prefix + "errors"] = int(sum(self.errors.values()))
+        for cat, n in sorted(self.errors.items()):
+            flat[f"{prefix}errors/{cat}"] = int(n)
+        flat[prefix + "cost_complete"] = int(self.cost_complete)
+        real = max(self.requests, 1)
+        flat[prefix + "latency_mean_s"] = self.latency_s / real if self.requests else 0.0
+        return flat
+
+
+def _chain(exc: BaseException) -> list[BaseException]:
+    out: list[BaseException] = []
+    x: BaseException | None = exc
+    while x is not None and len(out) < 10 and x not in out:
+        out.append(x)
+        x = x.__cause__ or x.__context__
+    return out
+
+
+_TIMEOUT_NAMES = frozenset({"Timeout", "APITimeoutError", "TimeoutException", "ReadTimeout", "ConnectTimeout", "PoolTimeout"})
+_CONNECT_NAMES = frozenset({"APIConnectionError", "ConnectError", "RemoteProtocolError", "ReadError"})
+_TRANSPORT_MODULES = frozenset({"litellm", "openai", "httpx", "httpcore", "aiohttp", "anyio", "h11", "h2", "ssl", "socket"})
+
+
+def categorize_error(exc: BaseException) -> str:
+    """Short, stable category for an exception raised by a litellm call.
+
+    ``"timeout"``, ``"bad_response"`` (unparseable / no choices), ``"connection"`` (refused,
+    reset, DNS), ``"http_<status>"`` (e.g. ``"http_500"``, ``"http_429"``, ``"http_401"``),
+    else ``"exception:<TypeName>"`` of the innermost cause (e.g. a crashing ``LocalModel``).
+    """
+    chain = _chain(exc)
+    msg = str(exc)
+    for x in chain:
+        if isinstance(x, (asyncio.TimeoutError, TimeoutError)) or type(x).__name__ in _TIMEOUT_NAMES:
+            return "timeout"
+    if "Request timed out" in msg:
+        return "timeout"
+    if (
+        any(isinstance(x, json.JSONDecodeError) for x in chain)
+        or "Empty or invalid response" in msg
+        or "no 'choices'" in msg
+        or "Invalid response object" in msg
+    ):
+        return "bad_response"
+    # an exception raised by user code (e.g. a LocalModel) that litellm wrapped
+    foreign = [
+        x
+        for x in chain[1:]
+        if type(x).__module__.split(".")[0] not in _TRANSPORT_MODULES and not isinstance(x, OSError)
+    ]
+    if foreign:
+        return f"exception:{type(foreign[-1]).__name__}"
+    for x in chain:
+        if isinstance(x, ConnectionError) or type(x).__name__ in _CONNECT_NAMES:
+            return "connection"
+    # the first HTTP status in the chain that came from a real response
+    for x in chain:
+        code = getattr(x, "status_code", None)
+        if isinstance(code, int) and 100 <= code < 600 and getattr(x, "response", None) is not None:
+            return f"http_{code}"
+    code = getattr(exc, "status_code", None)
+    if isinstance(code, int) and 100 <= code < 600:
+        return f"http_{code}"
+    return f"exception:{type(exc).__name__}"
+
+
+# ---------------------------------------------------------------------------------------------
+# the private event loop (one daemon thread per process, started lazily)
+# ---------------------------------------------------------------------------------------------
+class _LoopThread:
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._thread: threading.Thread | None = None
+        self._atexit = False
+
+    def loop(self) -> asyncio.AbstractEventLoop:
+        with self._lock:
+            if self._loop is None or self._thread is None or not self._thread.is_alive():
+                loop = asyncio.new_event_loop()
+                ready = threading.Event()
+
+                def _run() -> None:
+                    asyncio.set_event_loop(loop)
+                    loop.call_soon(ready.set)
+                    loop.run_forever()
+
+                t = threading.Thread(target=_run, name="ldpd-llm-loop", daemon=True)
+                t.start()
+                ready.wait(5)
+                self._loop, self._thread = loop, t
+                if not self._atexit:
+                    atexit.register(self.shutdown)
+                    self._atexit = True
+            return self._loop
+
+    def in_loop_thread(self) -> bool:
+        return self._thread is not None and threading.current_thread() is self._thread
+
+    def run(self, coro: Any, timeout: float) -> Any:
+        fut = asyncio.run_coroutine_threadsafe(coro, self.loop())
+        try:
+            return fut.result(timeout)
+        except BaseException:
+            fut.cancel()
+            raise
+
+    def shutdown(self, timeout: float = 2.0) -> None:
+        with self._lock:
+            loop, thread = self._loop, self._thread
+            self._loop = self._thread = None
+        if loop is None or thread is None:
+            return
+        if loop.is_running():
+
+            async def _cancel_all() -> None:
+                tasks = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+                for t in tasks:
+                    t.cancel()
+                if tasks:
+                    await asyncio.wait(tasks, timeout=timeout / 2)
+                # join the worker threads of asyncio.to_thread (cache writes, LocalModel.respond)
+                await asyncio.wait_for(asyncio.get_running_loop().shutdown_default_executor(), timeout / 2)
+
+            try:
+                asyncio.run_coroutine_threadsafe(_cancel_all(), loop).result(timeout)
+            except BaseException:  # noqa: BLE001 - best effort at shutdown
+                pass
+            loop.call_soon_threadsafe(loop.stop)
+        thread.join(timeout)
+        if not thread.is_alive():
+            try:
+                loop.close()
+            except Exception:  # noqa: BLE001
+                pass
+
+
+_RUNNER = _LoopThread()
+
+
+def shutdown() -> None:
+    """Stop the shared LLM event loop thread (cancels in-flight calls). Safe to call twice; the
+    next request starts a fresh loop. Also runs at interpreter exit."""
+    _RUNNER.shutdown()
+
+
+# ---------------------------------------------------------------------------------------------
+# client
+# ---------------------------------------------------------------------------------------------
+def _provider_of(model: str) -> str:
+    return model.split("/", 1)[0] if "/" in model else ""
+
+
+def _words(messages: Any) -> int:
+    n = 0
+    for m in messages or []:
+        c = m.get("content") if isinstance(m, dict) else getattr(m, "content", None)
+        if isinstance(c, str):
+            n += len(c.split())
+        elif isinstance(c, list):
+            n += sum(len(p.get("text", "").split()) for p in c if isinstance(p, dict) and isinstance(p.get("text"), str))
+    return n
+
+
+def _parse_arguments(raw: Any) -> dict | str:
+    if isinstance(raw, dict):
+        return raw
+    if raw is None:
+        return {}
+    if isinstance(raw, str):
+        if not raw.strip():
+            return {}
+        try:
+            val = json.loads(raw)
+        except (json.JSONDecodeError, ValueError):
+            return raw
+        return val if isinstance(val, dict) else raw
+    return str(raw)
+
+
+def _get(obj: Any, name: str, default: Any = None) -> Any:
+    if isinstance(obj, dict):
+        return obj.get(name, default)
+    return getattr(obj, name, default)
+
+
+class LLMClient:
+    """Robust chat client for one model (see the module docstring and docs/llm.md).
+
+    Args:
+        model: litellm model string: ``"openai/<name>"`` (+ ``api_base``) for llama.cpp / vLLM /
+            any OpenAI-compatible server, ``"ollama_chat/<name>"``, ``"gpt-4o-mini"``,
+            ``"<custom provider>/<anything>"`` for an in-process :class:`LocalModel`.
+        api_base: server URL, e.g. ``"http://127.0.0.1:8080/v1"``.
+        api_key_env: name of the environment variable holding the key; by default litellm reads
+            the provider's usual variable (``OPENAI_API_KEY``, ``ANTHROPIC_API_KEY``, ...). For an
+            ``openai/`` model with ``api_base`` and no key at all, a dummy key is sent (local
+            servers ignore it; the OpenAI SDK refuses to run without one).
+        timeout_s: per-attempt timeout (litellm ``timeout``).
+        num_retries: litellm retries after a failed attempt (0 = one attempt).
+        max_requests: budget of real calls for this client's lifetime; beyond it requests return
+            ``error="budget"`` without calling. Cache hits are free. ``None`` = unlimited.
+        cache_dir: directory of the shared :class:`~ldpd.teacher.cache.DiskCache` (``None`` =
+            no cache).
+        cache_mode: ``"readwrite"`` (read hits, store new successes), ``"read"`` (read hits,
+            store nothing), ``"replay"`` (never call out; a miss is ``error="replay_miss"``),
+            ``"off"``.
+        temperature, max_tokens: sampling parameters (part of the cache key).
+        concurrency: max simultaneous real calls within a round.
+        supports_tools: ``True`` registers the model with litellm as supporting function calling
+            (needed for unknown local models that do tools); ``None``/``False`` leave litellm's
+            registry as is. Tools are forwarded as given in every case.
+        extra: further litellm kwargs (``top_p``, ``seed``, ``stop``, ``tool_choice``,
+            ``response_format``, ``extra_headers``, ...). All but transport-only keys
+            (``extra_headers``, ``metadata``, ...) enter the cache key. ``api_key`` is refused.
+    """
+
+    def __init__(
+        self,
+        model: str,
+        api_base: str | None = None,
+        api_key_env: str | None = None,
+        timeout_s: float = 10.0,
+        num_retries: int = 1,
+        max_requests: int | None = None,
+        cache_dir: str | os.PathLike[str] | None = None,
+        cache_mode: CacheMode = "readwrite",
+        temperature: float = 0.0,
+        max_tokens: int = 512,
+        concurrency: int = 16,
+        supports_tools: bool | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> None:
+        if cache_mode not in CACHE_MODES:
+            raise ValueError(f"cache_mode must be one of {CACHE_MODES}, got {cache_mode!r}")
+        if timeout_s <= 0:
+            raise ValueError("timeout_s must be > 0")
+        if num_retries < 0:
+            raise ValueError("num_retries must be >= 0")
+        if concurrency < 1:
+            raise ValueError("concurrency must be >= 1")
+        extra = dict(extra or {})
+        bad = sorted(_FORBIDDEN_EXTRA & extra.keys())
+        if bad:
+            raise ValueError(f"extra may not set {bad} (API keys come from the environment only)")
+        self.model = model
+        self.api_base = api_base
+        self.api_key_env = api_key_env
+        self.timeout_s = float(timeout_s)
+        self.num_retries = int(num_retries)
+        self.max_requests = max_requests
+        self.cache_mode: CacheMode = cache_mode
+        self.cache: DiskCache | None = (
+            DiskCache(cache_dir) if cache_dir is not None and cache_mode != "off" else None
+        )
+        self.temperature = temperature
+        self.max_tokens = max_tokens
+        self.concurrency = int(concurrency)
+        self.supports_tools = supports_tools
+        self.extra = extra
+        self.stats = LLMStats()
+        self._reserved = 0  # real calls started (budget accounting)
+        self._warned: set[str] = set()
+        self._registered = False
+
+    def __repr__(self) -> str:
+        return f"LLMClient(model={self.model!r}, api_base={self.api_base!r})"
+
+    # -- public API ----------------------------------------------------------------------------
+    @property
+    def guard_s(self) -> float:
+        """Hard wall-clock bound of one request: ``timeout_s * (num_retries + 1) + slack``."""
+        return self.timeout_s * (self.num_retries + 1) + GUARD_SLACK_S
+
+    @property
+    def requests_left(self) -> int | None:
+        return None if self.max_requests is None else max(self.max_requests - self._reserved, 0)
+
+    @property
+    def tools_supported(self) -> bool:
+        """Whether litellm (or ``supports_tools``) says the model does function calling."""
+        if self.supports_tools is not None:
+            return bool(self.supports_tools)
+        try:
+            return bool(_litellm().supports_function_calling(model=self.model))
+        except Exception:  # noqa: BLE001
+            return False
+
+    def complete(self, request: LLMRequest) -> LLMResponse:
+        """One request (a round of one)."""
+        return self.complete_many([request])[0]
+
+    def complete_many(self, requests: list[LLMRequest]) -> list[LLMResponse]:
+        """One concurrent round. Results are in request order; never raises per request.
+
+        Callable repeatedly from sync code in any thread (also from a thread whose own event loop
+        is running, though async code should prefer :meth:`acomplete_many`). Must not be called
+        from inside a :class:`LocalModel` that runs on the LLM loop (``run_in_thread=False``).
+        """
+        reqs = list(requests)
+        if not reqs:
+            return []
+        if _RUNNER.in_loop_thread():
+            raise RuntimeError("complete_many called on the LLM loop thread; use `await acomplete_many(...)`")
+        try:
+            return _RUNNER.run(self._round(reqs), timeout=self._round_bound(len(reqs)))
+        except concurrent.futures.TimeoutError:
+            # Should not happen (every request has its own guard); never hang the caller.
+            log.warning("llm round of %d exceeded its outer bound; reporting timeouts", len(reqs))
+            for _ in reqs:
+                self._count_error("timeout")
+            return [LLMResponse.failure("timeout", tag=r.tag, detail="round bound exceeded") for r in reqs]
+
+    async def acomplete_many(self, requests: list[LLMRequest]) -> list[LLMResponse]:
+        """Async twin of :meth:`complete_many`, awaitable from any event loop."""
+        reqs = list(requests)
+        if not reqs:
+            return []
+        if _RUNNER.in_loop_thread():
+            return await self._round(reqs)
+        fut = asyncio.run_coroutine_threadsafe(self._round(reqs), _RUNNER.loop())
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(fut), self._round_bound(len(reqs)))
+        except asyncio.TimeoutError:
+            fut.cancel()
+            for _ in reqs:
+                self._count_error("timeout")
+            return [LLMResponse.failure("timeout", tag=r.tag, detail="round bound exceeded") for r in reqs]
+
+    def stats_dict(self, prefix: str = "") -> dict[str, float]:
+        """Flat counters, e.g. ``{"requests": 3, "errors/timeout": 1, ...}``; pass
+        ``prefix="teacher/"`` for metric names like ``teacher/requests``."""
+        return self.stats.to_dict(prefix)
+
+    def reset_stats(self) -> None:
+        """Zero the counters (the budget is not refilled)."""
+        self.stats = LLMStats()
+
+    def cache_key(self, request: LLMRequest) -> str:
+        """The content address of ``request`` for this client's model and parameters."""
+        return cache_key(self._key_material(request))
+
+    # -- internals -----------------------------------------------------------------------------
+    def _round_bound(self, n: int) -> float:
+        waves = math.ceil(n / self.concurrency)
+        return waves * self.guard_s + 10.0
+
+    def _key_material(self, request: LLMRequest) -> dict[str, Any]:
+        return {
+            "model": self.model,
+            "messages": request.messages,
+            "tools": request.tools or None,
+            "temperature": self.temperature,
+            "max_tokens": self.max_tokens,
+            "params": {k: v for k, v in self.extra.items() if k not in _TRANSPORT_KEYS},
+        }
+
+    def _api_key(self) -> str | None:
+        key = os.environ.get(self.api_key_env) if self.api_key_env else None
+        if self.api_key_env and not key and "missing_key" not in self._warned:
+            self._warned.add("missing_key")
+            log.warning("llm: environment variable %s is not set", self.api_key_env)
+        if not key and self.api_base and _provider_of(self.model) in _OPENAI_COMPATIBLE:
+            if not os.environ.get("OPENAI_API_KEY"):
+                key = _DUMMY_KEY
+        return key or None
+
+    def _redact(self, text: str, secret: str | None) -> str:
+        text = text.split("Traceback (most recent call last)")[0]
+        text = " ".join(text.split())[:300]
+        for s in {secret, os.environ.get(self.api_key_env) if self.api_key_env else None}:
+            if s and len(s) >= 4:
+                text = text.replace(s, "***")
+        return text
+
+    def _register_tools(self) -> None:
+        if self._registered or not self.supports_tools:
+            return
+        self._registered = True
+        litellm = _litellm()
+        try:
+            if litellm.supports_function_calling(model=self.model):
+                return
+        except Exception:  # noqa: BLE001 - unknown model: register below
+            pass
+        entry = {
+            "litellm_provider": _provider_of(self.model) or "openai",
+            "mode": "chat",
+            "supports_function_calling": True,
+            "supports_tool_choice": True,
+            "supports_parallel_function_calling": True,
+        }
+        try:
+            litellm.register_model({self.model: entry})
+        except Exception as e:  # noqa: BLE001
+            log.warning("llm: could not register %s as tool-capable (%s)", self.model, type(e).__name__)
+
+    def _count_error(self, cat: str) -> None:
+        self.stats.errors[cat] = self.stats.errors.get(cat, 0) + 1
+        if cat == "timeout":
+            self.stats.timeouts += 1
+        elif cat == "budget":
+            self.stats.budget_exhausted += 1
+
+    def _fail(self, cat: str, request: LLMRequest, latency: float = 0.0, detail: str | None = None) -> LLMResponse:
+        self._count_error(cat)
+        level = logging.WARNING if cat not in self._warned else logging.DEBUG
+        self._warned.add(cat)
+        log.log(level, "llm %s [%s] failed: %s%s", self.model, request.tag, cat, f" ({detail})" if detail else "")
+        return LLMResponse.failure(cat, tag=request.tag, latency_s=latency, detail=detail)
+
+    def _from_cache(self, key: str, request: LLMRequest) -> LLMResponse | None:
+        if self.cache is None or self.cache_mode == "off":
+            return None
+        t0 = time.perf_counter()
+        value = self.cache.get(key)
+        if value is None:
+            return None
+        try:
+            content = value["content"]
+            tool_calls = value["tool_calls"]
+            if content is not None and not isinstance(content, str):
+                raise TypeError("content")
+            if not isinstance(tool_calls, list) or not all(
+                isinstance(tc, dict) and {"id", "name", "arguments"} <= tc.keys() for tc in tool_calls
+            ):
+                raise TypeError("tool_calls")
+            resp = LLMResponse(
+                content=content,
+                tool_calls=tool_calls,
+                prompt_tokens=int(value.get("prompt_tokens", 0)),
+                completion_tokens=int(value.get("completion_tokens", 0)),
+                cost=0.0 if value.get("cost") is not None else None,  # a hit costs nothing
+                latency_s=max(time.perf_counter() - t0, 1e-9),
+                cached=True,
+                error=None,
+                tag=request.tag,
+            )
+        except (KeyError, TypeError, ValueError):
+            log.warning("llm cache: malformed entry %s; treating as a miss", self.cache.path(key))
+            return None
+        self.stats.cache_hits += 1
+        return resp
+
+    def _parse(self, raw: Any, request: LLMRequest, latency: float) -> LLMResponse:
+        choices = _get(raw, "choices")
+        if not choices:
+            raise ValueError("Invalid response object: no 'choices'")
+        msg = _get(choices[0], "message")
+        if msg is None:
+            raise ValueError("Invalid response object: no message")
+        content = _get(msg, "content")
+        if content is not None and not isinstance(content, str):
+            content = str(content)
+        calls = []
+        for i, tc in enumerate(_get(msg, "tool_calls") or []):
+            fn = _get(tc, "function")
+            name = _get(fn, "name")
+            if not name:
+                continue
+            calls.append({"id": _get(tc, "id") or f"call_{i}", "name": str(name), "arguments": _parse_arguments(_get(fn, "arguments"))})
+        usage = _get(raw, "usage")
+        pt = int(_get(usage, "prompt_tokens", 0) or 0) if usage is not None else 0
+        ct = int(_get(usage, "completion_tokens", 0) or 0) if usage is not None else 0
+        return LLMResponse(content, calls, pt, ct, self._cost(raw), latency, False, None, request.tag)
+
+    def _cost(self, raw: Any) -> float | None:
+        hidden = getattr(raw, "_hidden_params", None) or {}
+        cost = hidden.get("response_cost") if isinstance(hidden, dict) else None
+        if cost is None:
+            litellm = _litellm()
+            try:
+                known = self.model in litellm.model_cost or self.model.split("/", 1)[-1] in litellm.model_cost
+                if known:
+                    cost = litellm.completion_cost(completion_response=raw, model=self.model)
+            except Exception:  # noqa: BLE001 - unknown price
+                cost = None
+        return float(cost) if cost is not None else None
+
+    def _call_kwargs(self, request: LLMRequest, api_key: str | None) -> dict[str, Any]:
+        kw: dict[str, Any] = {
+            "drop_params": True,
+            **self.extra,
+            "model": self.model,
+            "messages": request.messages,
+            "temperature": self.temperature,
+            "max_tokens": self.max_tokens,
+            "timeout": self.timeout_s,
+            "num_retries": self.num_retries,
+        }
+        if request.tools:
+            kw["tools"] = request.tools
+        if self.api_base:
+            kw["api_base"] = self.api_base
+        if api_key:
+            kw["api_key"] = api_key
+        return kw
+
+    async def _round(self, reqs: list[LLMRequest]) -> list[LLMResponse]:
+        sem = asyncio.Semaphore(self.concurrency)
+        # Tasks are created in order and each reads the cache / reserves budget before its first
+        # await, so with a budget the first requests of the round (in list order) get the calls.
+        tasks = [asyncio.ensure_future(self._one(r, sem)) for r in reqs]
+        results = await asyncio.gather(*tasks, return_exceptions=True)
+        out: list[LLMResponse] = []
+        for r, res in zip(reqs, results):
+            if isinstance(res, LLMResponse):
+                out.append(res)
+            elif isinstance(res, asyncio.CancelledError):
+                out.append(self._fail("cancelled", r))
+            else:  # a bug in this module; still never raise per request
+                out.append(self._fail(f"exception:{type(res).__name__}", r))
+        return out
+
+    async def _one(self, request: LLMRequest, sem: asyncio.Semaphore) -> LLMResponse:
+        self.stats.calls += 1
+        key = cache_key(self._key_material(request))
+        hit = self._from_cache(key, request)
+        if hit is not None:
+            return hit
+        if self.cache_mode == "replay":
+            return self._fail("replay_miss", request)
+        if self.max_requests is not None and self._reserved >= self.max_requests:
+            return self._fail("budget", request)
+        self._reserved += 1
+        self.stats.requests += 1
+        self._register_tools()
+        litellm = _litellm()
+        api_key = self._api_key()
+        kwargs = self._call_kwargs(request, api_key)
+        async with sem:
+            t0 = time.perf_counter()
+            try:
+                raw = await asyncio.wait_for(litellm.acompletion(**kwargs), self.guard_s)
+                latency = time.perf_counter() - t0
+                resp = self._parse(raw, request, latency)
+            except asyncio.CancelledError:
+                raise
+            except asyncio.TimeoutError:
+                latency = time.perf_counter() - t0
+                self.stats.latency_s += latency
+                return self._fail("timeout", request, latency, f"no answer within the {self.guard_s:.1f} s guard")
+            except Exception as e:  # noqa: BLE001 - every failure becomes a category
+                latency = time.perf_counter() - t0
+                self.stats.latency_s += latency
+                return self._fail(categorize_error(e), request, latency, self._redact(f"{type(e).__name__}: {e}", api_key))
+        self.stats.latency_s += latency
+        self.stats.prompt_tokens += resp.prompt_tokens
+        self.stats.completion_tokens += resp.completion_tokens
+        if resp.cost is None:
+            self.stats.cost_unknown += 1
+        else:
+            self.stats.cost += resp.cost
+        if self.cache is not None and self.cache_mode == "readwrite":
+            value = {
+                "content": resp.content,
+                "tool_calls": resp.tool_calls,
+                "prompt_tokens": resp.prompt_tokens,
+                "completion_tokens": resp.completion_tokens,
+                "cost": resp.cost,
+                "model": self.model,
+                "created": time.time(),
+            }
+            await asyncio.to_thread(self.cache.put, key, value)
+        return resp
+
+
+# ---------------------------------------------------------------------------------------------
+# custom (in-process) providers
+# ---------------------------------------------------------------------------------------------
+def register_custom_provider(name: str, handler: Any) -> Any:
+    """Serve ``model="<name>/<anything>"`` in-process with ``handler`` (a ``litellm.CustomLLM``
+    instance or subclass, typically a :class:`LocalModel`). Idempotent: registering the same
+    handler again is a no-op; a different handler under the same name replaces the old one.
+    Returns the handler instance."""
+    litellm = _litellm()
+    if isinstance(handler, type) and issubclass(handler, litellm.CustomLLM):
+        handler = handler()
+    if not isinstance(handler, litellm.CustomLLM):
+        raise TypeError(f"handler must be a litellm.CustomLLM, got {type(handler).__name__}")
+    if not name or "/" in name:
+        raise ValueError(f"bad provider name {name!r}")
+    if name in litellm.provider_list and name not in litellm._custom_providers:
+        raise ValueError(f"{name!r} is a built-in litellm provider; pick another name")
+    with _litellm_lock:
+        current = list(litellm.custom_provider_map)
+        if any(it["provider"] == name and it["custom_handler"] is handler for it in current):
+            return handler
+        litellm.custom_provider_map = [it for it in current if it["provider"] != name] + [
+            {"provider": name, "custom_handler": handler}
+        ]
+        from litellm.utils import custom_llm_setup
+
+        custom_llm_setup()
+    return handler
+
+
+def _build_local_model() -> type:
+    litellm = _litellm()
+
+    class LocalModel(litellm.CustomLLM):
+        """Base class of in-process chat models served through litellm's custom providers.
+
+        Subclasses implement ``respond(messages, tools) -> dict`` returning either
+        ``{"content": str}`` or ``{"tool_calls": [{"name": str, "arguments": dict}]}`` (both keys
+        may be present; a bare ``str`` means content). This base class turns that into a litellm
+        ``ModelResponse`` (``finish_reason`` "tool_calls" or "stop"; tool-call ids
+        ``call_<len(messages)>_<i>``, unique within a growing conversation; usage = whitespace
+        word counts of the message contents and of the answer).
+
+        ``respond`` runs in a worker thread (``run_in_thread = True``) so a slow planner does not
+        block other requests or the timeout guard; set ``run_in_thread = False`` to run it on
+        the LLM loop (serialised; it must then not call ``complete_many``), or override
+        ``async arespond`` directly. Register with ``register_custom_provider("expert", Expert())``
+        and use ``LLMClient("expert/v1")``.
+        """
+
+        run_in_thread: bool = True
+
+        def respond(self, messages: list[dict], tools: list[dict] | None) -> dict | str:
+            raise NotImplementedError
+
+        async def arespond(self, messages: list[dict], tools: list[dict] | None) -> dict | str:
+            if self.run_in_thread:
+                return await asyncio.to_thread(self.respond, messages, tools)
+            return self.respond(messages, tools)
+
+        # litellm entry points (called with keyword arguments) ---------------------------------
+        def completion(self, *args: Any, **kwargs: Any) -> Any:
+            messages, tools, model = self._unpack(kwargs)
+            return self.to_model_response(model, messages, self.respond(messages, tools))
+
+        async def acompletion(self, *args: Any, **kwargs: Any) -> Any:
+            messages, tools, model = self._unpack(kwargs)
+            return self.to_model_response(model, messages, await self.arespond(messages, tools))
+
+        @staticmethod
+        def _unpack(kwargs: dict) -> tuple[list[dict], list[dict] | None, str]:
+            opt = kwargs.get("optional_params") or {}
+            return list(kwargs.get("messages") or []), opt.get("tools"), str(kwargs.get("model") or "local")
+
+        @staticmethod
+        def to_model_response(model: str, messages: list[dict], out: dict | str) -> Any:
+            if isinstance(out, str):
+                out = {"content": out}
+            if not isinstance(out, dict):
+                raise TypeError(f"respond() must return a dict or str, got {type(out).__name__}")
+            content = out.get("content")
+            calls = []
+            for i, tc in enumerate(out.get("tool_calls") or []):
+                args = tc.get("arguments", {})
+                calls.append(
+                    {
+                        "id": tc.get("id") or f"call_{len(messages)}_{i}",
+                        "type": "function",
+                        "function": {
+                            "name": tc["name"],
+                            "arguments": args if isinstance(args, str) else json.dumps(args, sort_keys=True),
+                        },
+                    }
+                )
+            message: dict[str, Any] = {"role": "assistant", "content": content}
+            if calls:
+                message["tool_calls"] = calls
+            completion_words = len((content or "").split()) + sum(len(c["function"]["arguments"].split()) for c in calls)
+            prompt_words = _words(messages)
+            return litellm.ModelResponse(
+                model=model,
+                choices=[{"index": 0, "message": message, "finish_reason": "tool_calls" if calls else "stop"}],
+                usage={
+                    "prompt_tokens": prompt_words,
+                    "completion_tokens": completion_words,
+                    "total_tokens": prompt_words + completion_words,
+                },
+            )
+
+    LocalModel.__module__ = __name__
+    LocalModel.__qualname__ = "LocalModel"
+    return LocalModel
+
+
+def __getattr__(name: str) -> Any:  # PEP 562: build LocalModel (which needs litellm) on first use
+    if name == "LocalModel":
+        with _litellm_lock:
+            cls = globals().get("_LOCAL_MODEL_CLS")
+        if cls is None:
+            cls = _build_local_model()
+            with _litellm_lock:
+                cls = globals().setdefault("_LOCAL_MODEL_CLS", cls)
+        globals()["LocalModel"] = cls
+        return cls
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

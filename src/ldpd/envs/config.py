@@ -79,6 +79,9 @@ LDPD_DEFAULTS: dict[str, Any] = {
     "obs_scale": {"x": 150.0, "y": 12.0, "v": 45.0},
     "obs_clip": False,
     "observation_backend": "numpy",
+    # Vectorised closest-lane search and collision broad phase (same results as highway-env's
+    # loops); False runs highway-env's own Road, for benchmarks and cross-checks.
+    "fast_road": True,
     # Episode end.
     "terminate_on": "cav_crash",
     "remove_exited": True,

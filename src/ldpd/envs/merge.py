@@ -103,7 +103,8 @@ class MergeEnv(AbstractEnv):
     def _reset(self) -> None:
         rng = self.np_random
         cfg = self.cfg
-        self.road = build_road(self.spec_road, rng, record_history=self.config["show_trajectories"])
+        self.road = build_road(self.spec_road, rng, record_history=self.config["show_trajectories"],
+                               fast=bool(cfg["fast_road"]))
         lo, hi = C.cav_range(cfg)
         n_cav = int(rng.integers(lo, hi + 1))
         lo, hi = C.hv_range(cfg)

@@ -126,12 +126,119 @@ def road_spec(cfg: dict) -> RoadSpec:
     )
 
 
-def build_road(spec: RoadSpec, np_random, record_history: bool = False):
+def _fast_classes():
+    """highway-env's Road and RoadNetwork with the two hottest loops vectorised (same results).
+
+    Profiling a hard scene (16 vehicles) put ~28% of a step in the all-pairs collision loop and
+    ~20% in the per-vehicle closest-lane search over every lane; both are numpy here.
+    """
+    from highway_env.road.road import Road, RoadNetwork
+    from highway_env.utils import wrap_to_pi
+
+    class FastRoadNetwork(RoadNetwork):
+        _arrays = None
+
+        def add_lane(self, _from, _to, lane):
+            super().add_lane(_from, _to, lane)
+            self._arrays = None
+
+        def _lane_arrays(self):
+            if self._arrays is None:
+                idx, rows = [], []
+                for _from, to_dict in self.graph.items():
+                    for _to, lanes in to_dict.items():
+                        for _id, l in enumerate(lanes):
+                            if abs(l.direction[0] - 1.0) > 0 or l.direction[1] != 0:
+                                raise ValueError("FastRoadNetwork supports lanes along +x only")
+                            sine = hasattr(l, "amplitude")
+                            rows.append((l.start[0], l.start[1], l.length, float(sine),
+                                         getattr(l, "amplitude", 0.0), getattr(l, "pulsation", 0.0),
+                                         getattr(l, "phase", 0.0)))
+                            idx.append((_from, _to, _id))
+                self._arrays = (idx, np.array(rows, dtype=float).T)
+            return self._arrays
+
+        def get_closest_lane_index(self, position, heading=None):
+            # Same formula as AbstractLane.distance_with_heading, for all lanes at once.
+            idx, (x0, y0, length, sine, amp, pul, phase) = self._lane_arrays()
+            s = position[0] - x0
+            wave = amp * np.sin(pul * s + phase) * sine
+            r = (position[1] - y0) - wave
+            d = np.abs(r) + np.maximum(s - length, 0) + np.maximum(-s, 0)
+            if heading is not None:
+                lane_heading = np.arctan(amp * pul * np.cos(pul * s + phase)) * sine
+                d = d + np.abs(wrap_to_pi(heading - lane_heading))
+            return idx[int(np.argmin(d))]
+
+    from highway_env.road.lane import AbstractLane
+    from highway_env.vehicle.objects import Landmark
+
+    class FastRoad(Road):
+        def neighbour_vehicles(self, vehicle, lane_index=None):
+            # Road.neighbour_vehicles with the per-object lane projection done in numpy.
+            lane_index = lane_index or vehicle.lane_index
+            if not lane_index:
+                return None, None
+            if self.neighbour_vehicles_connected_lanes:
+                return super().neighbour_vehicles(vehicle, lane_index)
+            lane = self.network.get_lane(lane_index)
+            s = lane.local_coordinates(vehicle.position)[0]
+            others = [v for v in self.vehicles + self.objects
+                      if v is not vehicle and not isinstance(v, Landmark)]
+            if not others:
+                return None, None
+            pos = np.array([v.position for v in others], dtype=float)
+            s_v = pos[:, 0] - lane.start[0]
+            r = pos[:, 1] - lane.start[1]
+            if hasattr(lane, "amplitude"):
+                r = r - lane.amplitude * np.sin(lane.pulsation * s_v + lane.phase)
+            on = (np.abs(r) <= lane.width / 2 + 1) & (-AbstractLane.VEHICLE_LENGTH <= s_v) & (
+                s_v < lane.length + AbstractLane.VEHICLE_LENGTH)
+            v_front = v_rear = None
+            ahead = np.flatnonzero(on & (s_v >= s))
+            if ahead.size:  # ties: the loop keeps the last one it meets
+                best = s_v[ahead].min()
+                v_front = others[int(ahead[s_v[ahead] == best][-1])]
+            behind = np.flatnonzero(on & (s_v < s))
+            if behind.size:  # ties: the loop keeps the first one
+                best = s_v[behind].max()
+                v_rear = others[int(behind[s_v[behind] == best][0])]
+            return v_front, v_rear
+
+        def step(self, dt: float) -> None:
+            for vehicle in self.vehicles:
+                vehicle.step(dt)
+            vs, objs = self.vehicles, self.objects
+            if not vs:
+                return
+            # Broad phase in numpy with _is_colliding's own sphere test; the exact polygon test
+            # runs only on surviving pairs, in highway-env's order (impacts depend on it).
+            allv = vs + objs
+            pos = np.array([v.position for v in allv], dtype=float)
+            diag = np.array([v.diagonal for v in allv], dtype=float)
+            speed = np.array([v.speed for v in vs], dtype=float)
+            dist = np.hypot(pos[None, :, 0] - pos[: len(vs), None, 0],
+                            pos[None, :, 1] - pos[: len(vs), None, 1])
+            near = dist <= (diag[: len(vs), None] + diag[None, :]) / 2 + speed[:, None] * dt
+            n = len(vs)
+            for i in range(n):
+                row = near[i]
+                for j in np.flatnonzero(row[i + 1 : n]) + i + 1:
+                    vs[i].handle_collisions(vs[j], dt)
+                for j in np.flatnonzero(row[n:]):
+                    vs[i].handle_collisions(objs[j], dt)
+
+    return FastRoad, FastRoadNetwork
+
+
+def build_road(spec: RoadSpec, np_random, record_history: bool = False, fast: bool = True):
     """A highway-env ``Road`` for the spec, with the obstacle at the end of the merge lane."""
     from highway_env.road.lane import LineType, SineLane, StraightLane
     from highway_env.road.road import Road, RoadNetwork
     from highway_env.vehicle.objects import Obstacle
 
+    if fast:
+        Road, RoadNetwork = _fast_classes()  # noqa: N806
     c, s, n = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
     net = RoadNetwork()
     for lane in spec.lanes:

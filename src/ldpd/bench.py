@@ -1,0 +1,99 @@
+"""`make bench`: speed figures, each next to its baseline measured in the same process.
+
+    python -m ldpd.bench [--section env,train,...] [--seconds S]
+
+Sections register themselves in SECTIONS; each prints its own table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+
+import numpy as np
+
+SECTIONS: dict = {}
+
+
+def section(name):
+    def deco(fn):
+        SECTIONS[name] = fn
+        return fn
+    return deco
+
+
+def _random_valid(rng, mask):
+    return np.array([rng.choice(np.flatnonzero(m)) for m in mask], dtype=np.int64)
+
+
+def gym_steps_per_s(config: dict, steps: int, seed: int = 0) -> float:
+    """Decision steps/s of the gymnasium env with random valid actions (resets included)."""
+    from ldpd.envs.merge import MergeEnv
+
+    env = MergeEnv(config=config)
+    rng = np.random.default_rng(seed)
+    _, info = env.reset(seed=seed)
+    ep = 0
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, info = env.step(_random_valid(rng, info["action_mask"]))
+        if term or trunc:
+            ep += 1
+            _, info = env.reset(seed=seed + ep)
+    return steps / (time.perf_counter() - t0)
+
+
+@section("env")
+def bench_env(args) -> None:
+    # Scenario 2, hard, fixed seeds, random valid actions. terminate_on="never" keeps the scene
+    # full for the whole 100 steps (random drivers crash within a few steps at hard density, and
+    # a benchmark of resets says little about stepping).
+    base = {"scenario": 2, "density": "hard", "terminate_on": "never"}
+    n = args.steps
+    fast = gym_steps_per_s(base, n)
+    stock = gym_steps_per_s({**base, "observation_backend": "highway", "fast_road": False}, n)
+    obs_only = gym_steps_per_s({**base, "fast_road": False}, n)
+    print("== env: scenario 2, hard, random valid actions, one core ==")
+    print(f"{'path':<52}{'decisions/s':>12}")
+    print(f"{'(a) ldpd env (numpy obs, vectorised road)':<52}{fast:>12.1f}")
+    print(f"{'(b) same env, stock Kinematics obs and Road':<52}{stock:>12.1f}")
+    print(f"{'    (numpy obs, stock Road)':<52}{obs_only:>12.1f}")
+    print(f"{'ratio (a)/(b)':<52}{fast / stock:>12.2f}")
+
+    from ldpd.envs import make_env
+
+    for workers in (1, 2):
+        env = make_env(2, "hard", num_envs=workers, seed=0, terminate_on="never")
+        env.rollout(5, break_when_any_done=False)  # warm-up (worker start)
+        t0 = time.perf_counter()
+        steps = max(1, n // workers)
+        env.rollout(steps, break_when_any_done=False)
+        sps = steps * workers / (time.perf_counter() - t0)
+        kind = "MergeTorchEnv" if workers == 1 else f"ParallelEnv({workers})"
+        print(f"{'TorchRL ' + kind:<46}{sps:>12.1f}")
+        env.close()
+
+
+def main(argv=None) -> None:
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # Import the modules that add sections.
+    for mod in ("ldpd.students.bench",):
+        try:
+            __import__(mod)
+        except ImportError:
+            pass
+    p = argparse.ArgumentParser(prog="ldpd.bench")
+    p.add_argument("--section", default=",".join(SECTIONS) or "env",
+                   help=f"comma-separated, of: {', '.join(SECTIONS)}")
+    p.add_argument("--steps", type=int, default=1500, help="decision steps per measurement")
+    args = p.parse_args(argv)
+    for name in args.section.split(","):
+        if name not in SECTIONS:
+            p.error(f"unknown section {name!r}; allowed: {', '.join(SECTIONS)}")
+        SECTIONS[name](args)
+        print()
+
+
+if __name__ == "__main__":
+    main()

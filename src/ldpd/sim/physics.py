@@ -1,0 +1,876 @@
+"""Array physics: one highway-env simulation frame of our merge road, in numpy.
+
+This is a re-implementation, on a state of arrays, of exactly what highway-env 1.12.1 does for
+the vehicles of :class:`ldpd.envs.merge.MergeEnv` during one frame:
+
+* ``Road.act()`` in row order: every HV (``IDMVehicle.act``: ``follow_road``, MOBIL
+  ``change_lane_policy`` with its timer and abort rule, ``steering_control``, IDM on the current
+  lane and, while changing lanes, the min with the target lane, ``ACC_MAX`` clip) and every CAV
+  (``MDPVehicle``/``ControlledVehicle.act``: ``follow_road``, ``steering_control``,
+  ``speed_control``);
+* ``Road.step(dt)``: every ``Vehicle.step`` (``clip_actions``, crashed vehicles braking to a stop,
+  kinematic bicycle, pending ``impact``, ``on_state_update`` lane), then pairwise collisions in row
+  order, vehicles then the obstacle (``handle_collisions`` / ``_is_colliding`` /
+  ``utils.are_polygons_intersecting``: spherical pre-check, separating axes, impact transition).
+
+The CAVs' meta-actions are applied by :func:`apply_actions` at the first frame of a decision, as
+``MergeEnv.step`` does (``MDPVehicle.act(action)`` for alive agents, then ``Road.act()``).
+
+Geometry is the :class:`~ldpd.envs.road.RoadSpec` (every lane runs along +x: straight lanes and
+one sine lane, highway-env's ``StraightLane``/``SineLane`` local coordinates), turned into lane
+tables once (:func:`lane_table`). Everything is vectorised over vehicles; the only Python loops
+are over lanes (lane ends, a handful), over the HVs that are mid-lane-change (highway-env's abort
+rule reads the other vehicles' targets in row order, so it is sequential by nature) and over the
+colliding pairs (rare). No highway-env object is touched here.
+
+Public API: :class:`SimState` (``from_scene``, ``from_env``, ``copy``), :func:`apply_actions`,
+:func:`step_frame`, :func:`step_decision`, :func:`predict` -> :class:`Trajectory`.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass, field, fields
+
+import numpy as np
+
+# ---------------------------------------------------------------------------------------------
+# highway-env constants (ControlledVehicle, Vehicle, AbstractLane, RoadObject, utils). A test
+# checks them against the installed highway-env.
+TAU_ACC = 0.6
+TAU_HEADING = 0.2
+TAU_LATERAL = 0.6
+TAU_PURSUIT = 0.5 * TAU_HEADING
+KP_A = 1 / TAU_ACC
+KP_HEADING = 1 / TAU_HEADING
+KP_LATERAL = 1 / TAU_LATERAL
+MAX_STEERING_ANGLE = np.pi / 3
+MAX_SPEED = 40.0
+MIN_SPEED = -40.0
+LANE_VEHICLE_LENGTH = 5.0  # AbstractLane.VEHICLE_LENGTH (on_lane, is_reachable_from, after_end)
+NOT_ZERO_EPS = 1e-2
+OBSTACLE_SIZE = 2.0  # RoadObject.LENGTH = WIDTH = 2
+NEIGHBOUR_MARGIN = 1.0  # Road.neighbour_vehicles: on_lane(..., margin=1)
+
+CAV, HV = 0, 1
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
+N_ACTIONS = 5
+
+DEFAULT_HV_PARAMS = {
+    "ACC_MAX": 6.0,
+    "COMFORT_ACC_MAX": 3.0,
+    "COMFORT_ACC_MIN": -5.0,
+    "DISTANCE_WANTED": 10.0,
+    "TIME_WANTED": 1.5,
+    "DELTA": 4.0,
+    "POLITENESS": 0.0,
+    "LANE_CHANGE_MIN_ACC_GAIN": 0.1,
+    "LANE_CHANGE_MAX_BRAKING_IMPOSED": 9.0,
+    "LANE_CHANGE_DELAY": 1.0,
+}
+
+
+def not_zero(x: np.ndarray, eps: float = NOT_ZERO_EPS) -> np.ndarray:
+    """``utils.not_zero`` element-wise: x if |x| > eps, else +-eps (sign of x, +eps at 0)."""
+    return np.where(np.abs(x) > eps, x, np.where(x >= 0, eps, -eps))
+
+
+def wrap_to_pi(x: np.ndarray) -> np.ndarray:
+    return np.mod(x + np.pi, 2 * np.pi) - np.pi
+
+
+# ---------------------------------------------------------------------------------------------
+# Lane tables
+
+
+@dataclass(frozen=True, eq=False)
+class LaneTable:
+    """The RoadSpec's lanes as arrays (index = row of ``RoadSpec.lanes``), plus the network's
+    topology as highway-env's ``RoadNetwork`` builds it from ``build_road``."""
+
+    ids: tuple[str, ...]
+    kind: np.ndarray  # int, 0 straight / 1 sine
+    x0: np.ndarray
+    y0: np.ndarray  # start y of the (base) line
+    length: np.ndarray
+    width: np.ndarray
+    amp: np.ndarray
+    puls: np.ndarray
+    phase: np.ndarray
+    forbidden: np.ndarray  # bool
+    speed_limit: np.ndarray
+    road: np.ndarray  # int id of the (from, to) road
+    lid: np.ndarray  # id of the lane within its road
+    road_n: np.ndarray  # number of lanes of its road
+    road_lane: np.ndarray  # [n_roads, max_lanes] lane row of (road, id), -1 if none
+    side_left: np.ndarray  # lane row of (from, to, id - 1), -1 if none
+    side_right: np.ndarray  # lane row of (from, to, id + 1), -1 if none
+    graph_order: np.ndarray  # lane rows in RoadNetwork iteration order (closest-lane ties)
+    next_roads: tuple  # per lane: tuple of lane-row arrays, one per next road in graph order
+    sine: np.ndarray  # bool, kind == 1
+    has_sine: bool
+    merge_lane: int
+    conflict_lane: int
+    merge_start: float
+    merge_end: float
+    road_end: float
+    obstacle: tuple[float, float]
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+    def local(self, x: np.ndarray, y: np.ndarray, lanes: np.ndarray | None = None):
+        """highway-env ``lane.local_coordinates`` of points: (longitudinal, lateral).
+
+        ``lanes=None``: every lane x every point, shape [n_lanes, P]; else one lane per point.
+        """
+        if lanes is None:
+            x0, y0 = self.x0[:, None], self.y0[:, None]
+            amp, puls, phase, sine = (self.amp[:, None], self.puls[:, None], self.phase[:, None],
+                                      self.sine[:, None])
+        else:
+            x0, y0, amp, puls, phase, sine = (self.x0[lanes], self.y0[lanes], self.amp[lanes],
+                                              self.puls[lanes], self.phase[lanes], self.sine[lanes])
+        # StraightLane: dot(delta, (1, 0)) and dot(delta, (-0, 1)) are exactly dx and dy here.
+        s = x - x0
+        r = y - y0
+        if self.has_sine:
+            r = np.where(sine, r - amp * np.sin(puls * s + phase), r)
+        return s, r
+
+    def heading_at(self, s: np.ndarray, lanes: np.ndarray | None = None) -> np.ndarray:
+        if lanes is None:
+            amp, puls, phase, sine = (self.amp[:, None], self.puls[:, None], self.phase[:, None],
+                                      self.sine[:, None])
+        else:
+            amp, puls, phase, sine = (self.amp[lanes], self.puls[lanes], self.phase[lanes],
+                                      self.sine[lanes])
+        if not self.has_sine:
+            return np.zeros(np.shape(s))
+        return np.where(sine, np.arctan(amp * puls * np.cos(puls * s + phase)), 0.0)
+
+
+@functools.lru_cache(maxsize=32)
+def lane_table(spec) -> LaneTable:
+    """Lane tables of a :class:`~ldpd.envs.road.RoadSpec` (cached per spec)."""
+    lanes = spec.lanes
+    n = len(lanes)
+    roads: list[tuple[str, str]] = []
+    for lane in lanes:
+        if lane.index[:2] not in roads:
+            roads.append(lane.index[:2])
+    road_of = np.array([roads.index(l.index[:2]) for l in lanes], dtype=np.int64)
+    lid = np.array([l.index[2] for l in lanes], dtype=np.int64)
+    road_n = np.array([int((road_of == road_of[i]).sum()) for i in range(n)], dtype=np.int64)
+    road_lane = np.full((len(roads), int(road_n.max())), -1, dtype=np.int64)
+    for i in range(n):
+        road_lane[road_of[i], lid[i]] = i
+    side_left = np.array([road_lane[road_of[i], lid[i] - 1] if lid[i] > 0 else -1
+                          for i in range(n)], dtype=np.int64)
+    side_right = np.array([road_lane[road_of[i], lid[i] + 1] if lid[i] < road_n[i] - 1 else -1
+                           for i in range(n)], dtype=np.int64)
+    # RoadNetwork.graph: dict _from -> dict _to -> [lanes] in add_lane (spec) order.
+    graph: dict[str, dict[str, list[int]]] = {}
+    for i, lane in enumerate(lanes):
+        a, b, _ = lane.index
+        graph.setdefault(a, {}).setdefault(b, []).append(i)
+    order = [i for a in graph for b in graph[a] for i in sorted(graph[a][b], key=lambda j: lid[j])]
+    next_roads = []
+    for lane in lanes:
+        _to = lane.index[1]
+        nxt = tuple(np.array(sorted(graph[_to][b], key=lambda j: lid[j]), dtype=np.int64)
+                    for b in graph.get(_to, {}))
+        next_roads.append(nxt)
+    kind = np.array([1 if l.kind == "sine" else 0 for l in lanes], dtype=np.int64)
+    ids = tuple(l.id for l in lanes)
+    return LaneTable(
+        ids=ids,
+        kind=kind,
+        x0=np.array([l.x0 for l in lanes], dtype=float),
+        y0=np.array([l.y for l in lanes], dtype=float),
+        length=np.array([l.x1 - l.x0 for l in lanes], dtype=float),
+        width=np.array([l.width for l in lanes], dtype=float),
+        amp=np.array([l.amplitude for l in lanes], dtype=float),
+        puls=np.array([l.pulsation for l in lanes], dtype=float),
+        phase=np.array([l.phase for l in lanes], dtype=float),
+        forbidden=np.array([l.forbidden for l in lanes], dtype=bool),
+        speed_limit=np.array([l.speed_limit for l in lanes], dtype=float),
+        road=road_of, lid=lid, road_n=road_n, road_lane=road_lane,
+        side_left=side_left, side_right=side_right,
+        graph_order=np.array(order, dtype=np.int64),
+        next_roads=tuple(next_roads),
+        sine=kind == 1, has_sine=bool((kind == 1).any()),
+        merge_lane=ids.index(spec.merge_lane), conflict_lane=ids.index(spec.conflict_lane),
+        merge_start=float(spec.merge_start), merge_end=float(spec.merge_end),
+        road_end=float(spec.length), obstacle=tuple(float(v) for v in spec.obstacle),
+    )
+
+
+def closest_lane(lt: LaneTable, x, y, heading) -> np.ndarray:
+    """``RoadNetwork.get_closest_lane_index(position, heading)``: argmin of
+    ``distance_with_heading`` over the lanes in graph order (first minimum wins)."""
+    s, r = lt.local(x, y)
+    ang = np.abs(wrap_to_pi(heading - lt.heading_at(s)))
+    L = lt.length[:, None]
+    d = np.abs(r) + np.maximum(s - L, 0) + np.maximum(0 - s, 0) + 1.0 * ang
+    return lt.graph_order[np.argmin(d[lt.graph_order], axis=0)]
+
+
+def lane_distance_l1(lt: LaneTable, lane: int, px, py):
+    """``lane.distance(position)``: |lateral| + distance beyond either end."""
+    s, r = lt.local(px, py, np.full(np.shape(px), lane))
+    return np.abs(r) + np.maximum(s - lt.length[lane], 0) + np.maximum(0 - s, 0)
+
+
+def reachable(lt: LaneTable, lanes: np.ndarray, x, y) -> np.ndarray:
+    """``lane.is_reachable_from(position)`` (False for -1 lanes)."""
+    ok = lanes >= 0
+    li = np.where(ok, lanes, 0)
+    s, r = lt.local(x, y, li)
+    close = (np.abs(r) <= 2 * lt.width[li]) & (0 <= s) & (s < lt.length[li] + LANE_VEHICLE_LENGTH)
+    return ok & ~lt.forbidden[li] & close
+
+
+# ---------------------------------------------------------------------------------------------
+# State
+
+
+@dataclass(frozen=True)
+class HVParams:
+    ACC_MAX: float = 6.0
+    COMFORT_ACC_MAX: float = 3.0
+    COMFORT_ACC_MIN: float = -5.0
+    DISTANCE_WANTED: float = 10.0
+    TIME_WANTED: float = 1.5
+    DELTA: float = 4.0
+    POLITENESS: float = 0.0
+    LANE_CHANGE_MIN_ACC_GAIN: float = 0.1
+    LANE_CHANGE_MAX_BRAKING_IMPOSED: float = 9.0
+    LANE_CHANGE_DELAY: float = 1.0
+
+    @classmethod
+    def from_dict(cls, d: dict | None) -> "HVParams":
+        names = {f.name for f in fields(cls)}
+        return cls(**{k: float(v) for k, v in (d or {}).items() if k in names})
+
+
+_ARRAYS = ("x", "y", "heading", "speed", "length", "width", "kind", "vid", "lane", "target_lane",
+           "target_speed", "speed_index", "crashed", "timer", "present", "impact", "has_impact",
+           "steering", "acceleration", "agent_vehicle", "target_speeds",
+           "obj_x", "obj_y", "obj_heading", "obj_length", "obj_width")
+
+
+@dataclass
+class SimState:
+    """Every vehicle's state as arrays, [N] per field, rows in highway-env's ``road.vehicles``
+    order (the Scene's rows). Rows are never removed: a vehicle that leaves the road gets
+    ``present=False`` and takes no further part (as ``MergeEnv`` removes it from the road)."""
+
+    lanes: LaneTable
+    x: np.ndarray
+    y: np.ndarray
+    heading: np.ndarray
+    speed: np.ndarray
+    length: np.ndarray
+    width: np.ndarray
+    kind: np.ndarray  # int8 CAV=0 / HV=1
+    vid: np.ndarray
+    lane: np.ndarray  # int, row of lanes
+    target_lane: np.ndarray
+    target_speed: np.ndarray
+    speed_index: np.ndarray  # CAVs; -1 for HVs
+    crashed: np.ndarray
+    timer: np.ndarray  # HVs' MOBIL timer
+    present: np.ndarray  # on the road
+    impact: np.ndarray  # [N, 2] pending collision displacement (applied at the next step)
+    has_impact: np.ndarray  # bool [N]
+    steering: np.ndarray  # last low-level action
+    acceleration: np.ndarray
+    agent_vehicle: np.ndarray  # [A] row per agent slot, -1 if none / not alive
+    target_speeds: np.ndarray  # the CAVs' discrete target speeds
+    obj_x: np.ndarray  # obstacles (road.objects)
+    obj_y: np.ndarray
+    obj_heading: np.ndarray
+    obj_length: np.ndarray
+    obj_width: np.ndarray
+    hv: HVParams = field(default_factory=HVParams)
+    dt: float = 1.0 / 15
+    frames: int = 3
+    t: float = 0.0
+    step: int = 0
+    remove_exited: bool = True
+
+    @property
+    def n(self) -> int:
+        return int(self.x.shape[0])
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.agent_vehicle.shape[0])
+
+    def copy(self) -> "SimState":
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        for name in _ARRAYS:
+            kw[name] = kw[name].copy()
+        return SimState(**kw)
+
+    def alive_agents(self) -> np.ndarray:
+        """bool [A]: slots whose CAV is on the road and not crashed (``MergeEnv._alive``)."""
+        av = self.agent_vehicle
+        row = np.where(av >= 0, av, 0)
+        return (av >= 0) & self.present[row] & ~self.crashed[row]
+
+    @classmethod
+    def from_scene(cls, scene, impact: np.ndarray | None = None,
+                   remove_exited: bool = True) -> "SimState":
+        """A state from a :class:`~ldpd.envs.scene.Scene`.
+
+        A Scene carries no pending collision ``impact`` (highway-env applies it one frame after
+        the overlap was detected): pass ``impact`` [N, 2] (NaN rows = none) to restore it, e.g.
+        via :meth:`from_env`; without it, the first frame after a collision can differ."""
+        lt = lane_table(scene.road)
+        n = scene.n
+        if impact is None:
+            imp = np.zeros((n, 2))
+            has = np.zeros(n, dtype=bool)
+        else:
+            impact = np.asarray(impact, dtype=float).reshape(n, 2)
+            has = ~np.isnan(impact).any(axis=1)
+            imp = np.where(has[:, None], impact, 0.0)
+        ox, oy = lt.obstacle
+        return cls(
+            lanes=lt,
+            x=np.asarray(scene.x, dtype=float).copy(),
+            y=np.asarray(scene.y, dtype=float).copy(),
+            heading=np.asarray(scene.heading, dtype=float).copy(),
+            speed=np.asarray(scene.speed, dtype=float).copy(),
+            length=np.asarray(scene.length, dtype=float).copy(),
+            width=np.asarray(scene.width, dtype=float).copy(),
+            kind=np.asarray(scene.kind, dtype=np.int8).copy(),
+            vid=np.asarray(scene.vid, dtype=np.int64).copy(),
+            lane=np.asarray(scene.lane, dtype=np.int64).copy(),
+            target_lane=np.asarray(scene.target_lane, dtype=np.int64).copy(),
+            target_speed=np.asarray(scene.target_speed, dtype=float).copy(),
+            speed_index=np.asarray(scene.speed_index, dtype=np.int64).copy(),
+            crashed=np.asarray(scene.crashed, dtype=bool).copy(),
+            timer=np.asarray(scene.timer, dtype=float).copy(),
+            present=np.ones(n, dtype=bool),
+            impact=imp, has_impact=has,
+            steering=np.zeros(n), acceleration=np.zeros(n),
+            agent_vehicle=np.asarray(scene.agent_vehicle, dtype=np.int64).copy(),
+            target_speeds=np.asarray(scene.target_speeds, dtype=float).copy(),
+            obj_x=np.array([ox]), obj_y=np.array([oy]), obj_heading=np.zeros(1),
+            obj_length=np.full(1, OBSTACLE_SIZE), obj_width=np.full(1, OBSTACLE_SIZE),
+            hv=HVParams.from_dict(scene.hv_params),
+            dt=float(scene.dt), frames=int(scene.frames), t=float(scene.t), step=int(scene.step),
+            remove_exited=remove_exited,
+        )
+
+    @classmethod
+    def from_env(cls, env) -> "SimState":
+        """``from_scene(env.scene())`` plus the vehicles' pending collision impacts (the one piece
+        of highway-env state a Scene does not carry). Only reads the env."""
+        impact = np.array([v.impact if getattr(v, "impact", None) is not None else (np.nan, np.nan)
+                           for v in env.road.vehicles], dtype=float).reshape(-1, 2)
+        return cls.from_scene(env.scene(), impact=impact,
+                              remove_exited=bool(env.cfg.get("remove_exited", True)))
+
+
+# ---------------------------------------------------------------------------------------------
+# Frame context: positions do not change during Road.act(), so the lane coordinates of every
+# object on every lane and the neighbour tables are computed once per frame.
+
+
+class _Ctx:
+    __slots__ = ("N", "M", "ox", "oy", "ov", "oc", "os", "S", "LAT", "front", "rear")
+
+    def __init__(self, st: SimState):
+        lt = st.lanes
+        N = st.n
+        self.N = N
+        self.ox = np.concatenate([st.x, st.obj_x])
+        self.oy = np.concatenate([st.y, st.obj_y])
+        oh = np.concatenate([st.heading, st.obj_heading])
+        self.ov = np.concatenate([st.speed, np.zeros(st.obj_x.shape[0])])
+        self.oc, self.os = np.cos(oh), np.sin(oh)
+        M = self.ox.shape[0]
+        self.M = M
+        S, LAT = lt.local(self.ox, self.oy)  # [L, M]
+        self.S, self.LAT = S, LAT
+        on = ((np.abs(LAT) <= lt.width[:, None] / 2 + NEIGHBOUR_MARGIN)
+              & (-LANE_VEHICLE_LENGTH <= S) & (S < lt.length[:, None] + LANE_VEHICLE_LENGTH))
+        on[:, :N] &= st.present[None, :]
+        # Road.neighbour_vehicles(vehicle e, lane L) for every e and L, over vehicles + objects:
+        # front: s_e <= s_o, smallest s_o, a later object wins ties; rear: s_o < s_e, largest,
+        # the first wins ties.
+        se = S[:, :N, None]  # [L, N, 1]
+        so = S[:, None, :]  # [L, 1, M]
+        cand = on[:, None, :] & ~np.eye(N, M, dtype=bool)[None]
+        fr = cand & (se <= so)
+        val = np.where(fr, so, np.inf)[:, :, ::-1]
+        fi = M - 1 - np.argmin(val, axis=2)
+        self.front = np.where(fr.any(axis=2), fi, -1)  # [L, N]
+        rr = cand & (so < se)
+        val = np.where(rr, so, -np.inf)
+        self.rear = np.where(rr.any(axis=2), np.argmax(val, axis=2), -1)
+
+
+def _idm(st: SimState, ctx: _Ctx, ego: np.ndarray, front: np.ndarray) -> np.ndarray:
+    """``IDMVehicle.acceleration(ego_vehicle=ego, front_vehicle=front)`` with the HVs'
+    parameters; ego/front index vehicles then objects, -1 = None. 0 for no ego or an obstacle."""
+    hp = st.hv
+    A = hp.COMFORT_ACC_MAX
+    valid = (ego >= 0) & (ego < ctx.N)
+    e = np.where(valid, ego, 0)
+    lane_e = st.lane[e]
+    v0 = np.clip(st.target_speed[e], 0, st.lanes.speed_limit[lane_e])
+    v = st.speed[e]
+    acc = A * (1 - np.power(np.maximum(v, 0) / np.abs(not_zero(v0)), hp.DELTA))
+    hasf = front >= 0
+    f = np.where(hasf, front, 0)
+    x0 = st.lanes.x0[lane_e]
+    d = (ctx.ox[f] - x0) - (st.x[e] - x0)
+    ce, se = ctx.oc[e], ctx.os[e]
+    vf = ctx.ov[f]
+    dv = (v * ce - vf * ctx.oc[f]) * ce + (v * se - vf * ctx.os[f]) * se
+    ab = -hp.COMFORT_ACC_MAX * hp.COMFORT_ACC_MIN
+    d_star = hp.DISTANCE_WANTED + v * hp.TIME_WANTED + v * dv / (2 * np.sqrt(ab))
+    acc = np.where(hasf, acc - A * np.power(d_star / not_zero(d), 2), acc)
+    return np.where(valid, acc, 0.0)
+
+
+def _desired_gap(st: SimState, ctx: _Ctx, ego: np.ndarray, front: np.ndarray) -> np.ndarray:
+    hp = st.hv
+    v = st.speed[ego]
+    ce, se = ctx.oc[ego], ctx.os[ego]
+    vf = ctx.ov[front]
+    dv = (v * ce - vf * ctx.oc[front]) * ce + (v * se - vf * ctx.os[front]) * se
+    ab = -hp.COMFORT_ACC_MAX * hp.COMFORT_ACC_MIN
+    return hp.DISTANCE_WANTED + v * hp.TIME_WANTED + v * dv / (2 * np.sqrt(ab))
+
+
+def _follow_road(st: SimState, mask: np.ndarray) -> None:
+    """``ControlledVehicle.follow_road`` for the rows in ``mask`` (in place on target_lane):
+    past ``length - VEHICLE_LENGTH / 2`` of the target lane, switch to ``next_lane``."""
+    lt = st.lanes
+    tl = st.target_lane
+    s = st.x - lt.x0[tl]  # target lane longitudinal
+    need = mask & (s > lt.length[tl] - LANE_VEHICLE_LENGTH / 2)
+    if not need.any():
+        return
+    rows = np.flatnonzero(need)
+    for L in np.unique(tl[rows]):
+        r = rows[tl[rows] == L]
+        roads = lt.next_roads[L]
+        if not roads:  # no road leaves this lane's end node: KeyError -> stay
+            continue
+        # Projected position on the current target lane: lane.position(long, 0).
+        long, _ = lt.local(st.x[r], st.y[r], np.full(r.shape, L))
+        px = lt.x0[L] + long
+        py = lt.y0[L] + (lt.amp[L] * np.sin(lt.puls[L] * long + lt.phase[L]) if lt.sine[L]
+                         else 0.0) * np.ones(r.shape)
+        best_lane = np.full(r.shape, -1, dtype=np.int64)
+        best_d = np.full(r.shape, np.inf)
+        for road_lanes in roads:
+            if len(road_lanes) == lt.road_n[L]:
+                cand = np.full(r.shape, road_lanes[lt.lid[L]])
+                dist = lane_distance_l1(lt, int(road_lanes[lt.lid[L]]), px, py)
+            else:
+                ds = np.stack([lane_distance_l1(lt, int(l), px, py) for l in road_lanes])
+                k = np.argmin(ds, axis=0)
+                cand = road_lanes[k]
+                dist = ds[k, np.arange(r.shape[0])]
+            better = dist < best_d
+            best_lane = np.where(better, cand, best_lane)
+            best_d = np.where(better, dist, best_d)
+        st.target_lane[r] = best_lane
+
+
+def _steering(st: SimState, rows: np.ndarray) -> np.ndarray:
+    """``ControlledVehicle.steering_control(target_lane)`` for ``rows``."""
+    lt = st.lanes
+    tl = st.target_lane[rows]
+    x, y, v, h = st.x[rows], st.y[rows], st.speed[rows], st.heading[rows]
+    long, lat = lt.local(x, y, tl)
+    fut = lt.heading_at(long + v * TAU_PURSUIT, tl)
+    lat_cmd = -KP_LATERAL * lat
+    head_cmd = np.arcsin(np.clip(lat_cmd / not_zero(v), -1, 1))
+    head_ref = fut + np.clip(head_cmd, -np.pi / 4, np.pi / 4)
+    rate = KP_HEADING * wrap_to_pi(head_ref - h)
+    slip = np.arcsin(np.clip(st.length[rows] / 2 / not_zero(v) * rate, -1, 1))
+    steer = np.arctan(2 * np.tan(slip))
+    return np.clip(steer, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
+
+
+def speed_to_index(speed: np.ndarray, target_speeds: np.ndarray) -> np.ndarray:
+    """``MDPVehicle.speed_to_index`` (uniform target speeds, rounding half to even)."""
+    ts = target_speeds
+    x = (speed - ts[0]) / (ts[-1] - ts[0])
+    return np.clip(np.round(x * (ts.size - 1)), 0, ts.size - 1).astype(np.int64)
+
+
+# ---------------------------------------------------------------------------------------------
+# The CAVs' meta-actions
+
+
+def _apply_actions_inplace(st: SimState, actions: np.ndarray) -> None:
+    a = np.asarray(actions).reshape(-1)
+    if a.shape[0] != st.n_agents:
+        raise ValueError(f"actions: expected {st.n_agents} (one per agent slot), got {a.shape[0]}")
+    if ((a < 0) | (a >= N_ACTIONS)).any():
+        raise ValueError(f"actions={a.tolist()}: each must be in 0..{N_ACTIONS - 1}")
+    alive = st.alive_agents()
+    if not alive.any():
+        return
+    rows = st.agent_vehicle[alive]
+    act = a[alive]
+    mask = np.zeros(st.n, dtype=bool)
+    mask[rows] = True
+    _follow_road(st, mask)  # ControlledVehicle.act starts with follow_road
+    lt = st.lanes
+    # FASTER / SLOWER: from the current speed's index (MDPVehicle.act).
+    sp = (act == FASTER) | (act == SLOWER)
+    if sp.any():
+        r = rows[sp]
+        idx = speed_to_index(st.speed[r], st.target_speeds) + np.where(act[sp] == FASTER, 1, -1)
+        idx = np.clip(idx, 0, st.target_speeds.size - 1)
+        st.speed_index[r] = idx
+        st.target_speed[r] = st.target_speeds[idx]
+    # LANE_LEFT / LANE_RIGHT: relative to the target lane, if reachable.
+    lc = (act == LANE_LEFT) | (act == LANE_RIGHT)
+    if lc.any():
+        r = rows[lc]
+        t = st.target_lane[r]
+        new_id = np.clip(lt.lid[t] + np.where(act[lc] == LANE_RIGHT, 1, -1), 0, lt.road_n[t] - 1)
+        new_lane = lt.road_lane[lt.road[t], new_id]
+        ok = reachable(lt, new_lane, st.x[r], st.y[r])
+        st.target_lane[r] = np.where(ok, new_lane, t)
+
+
+def apply_actions(state: SimState, actions) -> SimState:
+    """The CAVs' meta-actions (``MDPVehicle.act(action)`` for each alive agent slot): target
+    lane / target speed updates. Returns a new state."""
+    st = state.copy()
+    _apply_actions_inplace(st, actions)
+    return st
+
+
+# ---------------------------------------------------------------------------------------------
+# Road.act()
+
+
+def _act_inplace(st: SimState) -> None:
+    lt, hp = st.lanes, st.hv
+    N = st.n
+    if N == 0:
+        return
+    ctx = _Ctx(st)
+    is_hv = st.kind == HV
+    hv_act = st.present & is_hv & ~st.crashed  # IDMVehicle.act returns early when crashed
+    ctl = st.present & (~is_hv | ~st.crashed)  # vehicles that run follow_road + steering
+    tgt_pre = st.target_lane.copy()
+    _follow_road(st, ctl)
+
+    # ---- MOBIL (IDMVehicle.change_lane_policy)
+    changing = hv_act & (st.lane != st.target_lane)
+    fire = hv_act & ~changing & (hp.LANE_CHANGE_DELAY < st.timer)
+    if fire.any():
+        st.timer[fire] = 0.0
+        e = np.flatnonzero(fire)
+        lane_e = st.lane[e]
+        op = ctx.front[lane_e, e]
+        of = ctx.rear[lane_e, e]
+        self_a = _idm(st, ctx, e, op)
+        of_a = _idm(st, ctx, of, e)
+        of_pred_a = _idm(st, ctx, of, op)
+        moving = np.abs(st.speed[e]) >= 1
+        new_t = st.target_lane[e].copy()
+        for side in (lt.side_left, lt.side_right):
+            c = side[lane_e]
+            ok = (c >= 0) & moving & reachable(lt, c, st.x[e], st.y[e])
+            if not ok.any():
+                continue
+            ci = np.where(c >= 0, c, 0)
+            np_ = ctx.front[ci, e]
+            nf = ctx.rear[ci, e]
+            nf_a = _idm(st, ctx, nf, np_)
+            nf_pred_a = _idm(st, ctx, nf, e)
+            ok &= ~(nf_pred_a < -hp.LANE_CHANGE_MAX_BRAKING_IMPOSED)
+            self_pred_a = _idm(st, ctx, e, np_)
+            jerk = self_pred_a - self_a + hp.POLITENESS * (nf_pred_a - nf_a + of_pred_a - of_a)
+            ok &= ~(jerk < hp.LANE_CHANGE_MIN_ACC_GAIN)
+            new_t = np.where(ok, c, new_t)
+        st.target_lane[e] = new_t
+
+    # ---- abort rule, sequential in row order: a lane change on the same road is aborted if
+    # another (controlled) vehicle, not on that lane, targets it and is 0 < d < d* ahead.
+    # Vehicles earlier in the row order have acted this frame (their new target counts), later
+    # ones still show the target they had before this frame's Road.act().
+    abort = changing & (lt.road[st.lane] == lt.road[st.target_lane])
+    if abort.any():
+        idx = np.arange(N)
+        for j in np.flatnonzero(abort):
+            tj = st.target_lane[j]
+            seen = np.where(idx < j, st.target_lane, tgt_pre)
+            cand = st.present & (idx != j) & (st.lane != tj) & (seen == tj)
+            if not cand.any():
+                continue
+            v = np.flatnonzero(cand)
+            x0 = lt.x0[st.lane[j]]
+            d = (st.x[v] - x0) - (st.x[j] - x0)
+            d_star = _desired_gap(st, ctx, np.full(v.shape, j), v)
+            if ((0 < d) & (d < d_star)).any():
+                st.target_lane[j] = st.lane[j]
+
+    # ---- low-level control
+    rows = np.flatnonzero(ctl)
+    st.steering[rows] = _steering(st, rows)
+    cav = rows[~is_hv[rows]]
+    st.acceleration[cav] = KP_A * (st.target_speed[cav] - st.speed[cav])
+    h = np.flatnonzero(hv_act)
+    if h.size:
+        acc = _idm(st, ctx, h, ctx.front[st.lane[h], h])
+        chg = st.lane[h] != st.target_lane[h]
+        if chg.any():
+            acc_t = _idm(st, ctx, h, ctx.front[st.target_lane[h], h])
+            acc = np.where(chg, np.minimum(acc, acc_t), acc)
+        st.acceleration[h] = np.clip(acc, -hp.ACC_MAX, hp.ACC_MAX)
+
+
+# ---------------------------------------------------------------------------------------------
+# Road.step(dt)
+
+
+def _polygons(x, y, heading, length, width) -> np.ndarray:
+    """``RoadObject.polygon()`` without the closing point: [P, 4, 2]."""
+    hl, hw = length / 2, width / 2
+    px = np.stack([-hl, -hl, hl, hl], axis=1)
+    py = np.stack([-hw, hw, hw, -hw], axis=1)
+    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
+    return np.stack([c * px - s * py + x[:, None], s * px + c * py + y[:, None]], axis=2)
+
+
+def _sat(pa: np.ndarray, pb: np.ndarray, da: np.ndarray, db: np.ndarray):
+    """``utils.are_polygons_intersecting`` for P pairs of 4-gons at once.
+
+    Returns (intersecting [P], will_intersect [P], translation [P, 2])."""
+    P = pa.shape[0]
+    # 8 axes: the edges of a, then of b (p1 -> p2 with the closing edge last).
+    ea = np.roll(pa, -1, axis=1) - pa
+    eb = np.roll(pb, -1, axis=1) - pb
+    e = np.concatenate([ea, eb], axis=1)  # [P, 8, 2]
+    normal = np.stack([-e[..., 1], e[..., 0]], axis=2)
+    normal = normal / np.sqrt((normal ** 2).sum(axis=2, keepdims=True))
+    proj_a = np.einsum("pkd,pid->pki", normal, pa)  # [P, 8, 4]
+    proj_b = np.einsum("pkd,pid->pki", normal, pb)
+    min_a, max_a = proj_a.min(axis=2), proj_a.max(axis=2)
+    min_b, max_b = proj_b.min(axis=2), proj_b.max(axis=2)
+
+    def interval(mna, mxa, mnb, mxb):
+        return np.where(mna < mnb, mnb - mxa, mna - mxb)
+
+    intersecting = ~(interval(min_a, max_a, min_b, max_b) > 0).any(axis=1)
+    vp = np.einsum("pkd,pd->pk", normal, da - db)
+    min_a2 = np.where(vp < 0, min_a + vp, min_a)
+    max_a2 = np.where(vp < 0, max_a, max_a + vp)
+    dist = interval(min_a2, max_a2, min_b, max_b)
+    will = ~(dist > 0).any(axis=1)
+    k = np.argmin(np.abs(dist), axis=1)
+    ar = np.arange(P)
+    nk = normal[ar, k]
+    dc = pa.mean(axis=1) - pb.mean(axis=1)
+    sign = np.where((dc * nk).sum(axis=1) > 0, 1.0, -1.0)
+    translation = np.abs(dist[ar, k])[:, None] * sign[:, None] * nk
+    return intersecting, will, translation
+
+
+@functools.lru_cache(maxsize=64)
+def _pairs(N: int, M_obj: int):
+    """Collision pairs in ``Road.step`` order: for each i, (i, j > i) then (i, object)."""
+    a, b = [], []
+    for i in range(N):
+        a += [i] * (N - 1 - i + M_obj)
+        b += list(range(i + 1, N)) + list(range(N, N + M_obj))
+    return np.array(a, dtype=np.int64), np.array(b, dtype=np.int64)
+
+
+def _step_inplace(st: SimState, dt: float) -> None:
+    N = st.n
+    if N == 0:
+        return
+    pres = st.present
+    is_hv = st.kind == HV
+    st.timer[pres & is_hv] += dt  # IDMVehicle.step
+    # Vehicle.clip_actions
+    steer = np.where(st.crashed, 0.0, st.steering)
+    acc = np.where(st.crashed, -1.0 * st.speed, st.acceleration)
+    acc = np.where(st.speed > MAX_SPEED, np.minimum(acc, 1.0 * (MAX_SPEED - st.speed)),
+                   np.where(st.speed < MIN_SPEED, np.maximum(acc, 1.0 * (MIN_SPEED - st.speed)),
+                            acc))
+    st.steering = np.where(pres, steer, st.steering)
+    st.acceleration = np.where(pres, acc, st.acceleration)
+    beta = np.arctan(1 / 2 * np.tan(steer))
+    v = st.speed
+    hb = st.heading + beta
+    nx = st.x + v * np.cos(hb) * dt
+    ny = st.y + v * np.sin(hb) * dt
+    imp = pres & st.has_impact
+    nx = np.where(imp, nx + st.impact[:, 0], nx)
+    ny = np.where(imp, ny + st.impact[:, 1], ny)
+    nh = st.heading + v * np.sin(beta) / (st.length / 2) * dt
+    nv = st.speed + acc * dt
+    st.x = np.where(pres, nx, st.x)
+    st.y = np.where(pres, ny, st.y)
+    st.heading = np.where(pres, nh, st.heading)
+    st.speed = np.where(pres, nv, st.speed)
+    st.crashed = st.crashed | imp
+    st.has_impact = st.has_impact & ~imp
+    # on_state_update
+    lanes = closest_lane(st.lanes, st.x, st.y, st.heading)
+    st.lane = np.where(pres, lanes, st.lane)
+    _collisions(st, dt)
+
+
+def _collisions(st: SimState, dt: float) -> None:
+    N = st.n
+    Mo = st.obj_x.shape[0]
+    ia, ib = _pairs(N, Mo)
+    if ia.size == 0:
+        return
+    ox = np.concatenate([st.x, st.obj_x])
+    oy = np.concatenate([st.y, st.obj_y])
+    oh = np.concatenate([st.heading, st.obj_heading])
+    ov = np.concatenate([st.speed, np.zeros(Mo)])
+    ol = np.concatenate([st.length, st.obj_length])
+    ow = np.concatenate([st.width, st.obj_width])
+    opres = np.concatenate([st.present, np.ones(Mo, dtype=bool)])
+    diag = np.sqrt(ol ** 2 + ow ** 2)
+    dx, dy = ox[ib] - ox[ia], oy[ib] - oy[ia]
+    near = opres[ia] & opres[ib] & ~(np.sqrt(dx * dx + dy * dy)
+                                      > (diag[ia] + diag[ib]) / 2 + ov[ia] * dt)
+    if not near.any():
+        return
+    a, b = ia[near], ib[near]
+    poly = _polygons(ox, oy, oh, ol, ow)
+    oc, os_ = np.cos(oh), np.sin(oh)
+    disp = np.stack([ov * oc * dt, ov * os_ * dt], axis=1)
+    inter, will, trans = _sat(poly[a], poly[b], disp[a], disp[b])
+    # handle_collisions in pair order: impacts are assigned (the last pair wins), crashes OR-ed.
+    for k in np.flatnonzero(will):
+        i, j = a[k], b[k]
+        if j >= N:  # other is an Obstacle
+            st.impact[i] = trans[k]
+            st.has_impact[i] = True
+        else:
+            st.impact[i] = trans[k] / 2
+            st.impact[j] = -trans[k] / 2
+            st.has_impact[i] = st.has_impact[j] = True
+        if inter[k]:
+            st.crashed[i] = True
+            if j < N:
+                st.crashed[j] = True
+
+
+# ---------------------------------------------------------------------------------------------
+# Public stepping
+
+
+def step_frame(state: SimState, dt: float | None = None) -> SimState:
+    """One simulation frame (``Road.act()`` then ``Road.step(dt)``); returns a new state.
+    Meta-actions are not applied here: see :func:`apply_actions` / :func:`step_decision`."""
+    st = state.copy()
+    dt = st.dt if dt is None else float(dt)
+    _act_inplace(st)
+    _step_inplace(st, dt)
+    st.t += dt
+    return st
+
+
+def _step_decision_inplace(st: SimState, actions) -> None:
+    _apply_actions_inplace(st, actions)
+    for _ in range(st.frames):
+        _act_inplace(st)
+        _step_inplace(st, st.dt)
+        st.t += st.dt
+    st.step += 1
+    if st.remove_exited:
+        gone = st.present & (st.x > st.lanes.road_end)
+        st.present &= ~gone
+    # MergeEnv._alive: a slot whose CAV crashed or left stops acting.
+    alive = st.alive_agents()
+    st.agent_vehicle = np.where(alive, st.agent_vehicle, -1)
+
+
+def step_decision(state: SimState, actions) -> SimState:
+    """One decision step as ``MergeEnv.step(actions)`` does it: the alive agents' meta-actions,
+    then ``frames`` simulation frames, then the removal of vehicles past the road's end."""
+    st = state.copy()
+    _step_decision_inplace(st, actions)
+    return st
+
+
+@dataclass
+class Trajectory:
+    """States at decision steps 0..T (row 0 = the start). Arrays [T+1, N] in the state's rows."""
+
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    speed: np.ndarray
+    heading: np.ndarray
+    lane: np.ndarray
+    target_lane: np.ndarray
+    crashed: np.ndarray
+    present: np.ndarray
+    vid: np.ndarray
+    kind: np.ndarray
+    length: np.ndarray
+    agent_vehicle: np.ndarray  # [A] at the start
+    actions: np.ndarray  # [T, A] the actions applied at each decision
+    final: SimState | None = None
+
+    @property
+    def n_steps(self) -> int:
+        return int(self.t.shape[0]) - 1
+
+
+FOLLOW_UPS = ("idle", "repeat")
+
+
+def predict(scene_or_state, actions, n_steps: int, follow_up: str = "idle") -> Trajectory:
+    """Roll the physics ``n_steps`` decisions ahead from a Scene or SimState.
+
+    CAVs take ``actions`` [A] at the first decision, then IDLE (``follow_up="idle"``) or the same
+    actions again (``"repeat"``); HVs follow IDM + MOBIL throughout."""
+    if follow_up not in FOLLOW_UPS:
+        raise ValueError(f"follow_up={follow_up!r}: allowed values are {', '.join(FOLLOW_UPS)}")
+    st = (scene_or_state.copy() if isinstance(scene_or_state, SimState)
+          else SimState.from_scene(scene_or_state))
+    a0 = np.asarray(actions, dtype=np.int64).reshape(-1)
+    T, N = int(n_steps), st.n
+    out = {k: np.empty((T + 1, N)) for k in ("x", "y", "speed", "heading")}
+    lane = np.empty((T + 1, N), dtype=np.int64)
+    tlane = np.empty((T + 1, N), dtype=np.int64)
+    crashed = np.empty((T + 1, N), dtype=bool)
+    present = np.empty((T + 1, N), dtype=bool)
+    t = np.empty(T + 1)
+    acts = np.empty((T, st.n_agents), dtype=np.int64)
+    agent_vehicle = st.agent_vehicle.copy()
+    idle = np.full_like(a0, IDLE)
+
+    def record(k):
+        out["x"][k], out["y"][k], out["speed"][k], out["heading"][k] = st.x, st.y, st.speed, st.heading
+        lane[k], tlane[k], crashed[k], present[k], t[k] = (st.lane, st.target_lane, st.crashed,
+                                                           st.present, st.t)
+
+    record(0)
+    for k in range(T):
+        a = a0 if (k == 0 or follow_up == "repeat") else idle
+        acts[k] = a
+        _step_decision_inplace(st, a)
+        record(k + 1)
+    return Trajectory(t=t, x=out["x"], y=out["y"], speed=out["speed"], heading=out["heading"],
+                      lane=lane, target_lane=tlane, crashed=crashed, present=present,
+                      vid=st.vid.copy(), kind=st.kind.copy(), length=st.length.copy(),
+                      agent_vehicle=agent_vehicle, actions=acts, final=st)

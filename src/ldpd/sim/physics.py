@@ -236,6 +236,10 @@ def reachable(lt: LaneTable, lanes: np.ndarray, x, y) -> np.ndarray:
 # State
 
 
+# ---------------------------------------------------------------------------------------------
+# State
+
+
 @dataclass(frozen=True)
 class HVParams:
     ACC_MAX: float = 6.0
@@ -257,15 +261,19 @@ class HVParams:
 
 _ARRAYS = ("x", "y", "heading", "speed", "length", "width", "kind", "vid", "lane", "target_lane",
            "target_speed", "speed_index", "crashed", "timer", "present", "impact", "has_impact",
-           "steering", "acceleration", "agent_vehicle", "target_speeds",
-           "obj_x", "obj_y", "obj_heading", "obj_length", "obj_width")
+           "steering", "acceleration", "agent_vehicle")
 
 
 @dataclass
 class SimState:
-    """Every vehicle's state as arrays, [N] per field, rows in highway-env's ``road.vehicles``
-    order (the Scene's rows). Rows are never removed: a vehicle that leaves the road gets
-    ``present=False`` and takes no further part (as ``MergeEnv`` removes it from the road)."""
+    """Every vehicle's state as arrays, rows in highway-env's ``road.vehicles`` order (the
+    Scene's rows). Rows are never removed: a vehicle that leaves the road gets ``present=False``
+    and takes no further part (``MergeEnv`` removes it from the road).
+
+    A state may hold ``nb`` independent copies of a scene (a batch, see :meth:`tile`): the
+    vehicle arrays are then ``nb`` blocks of ``n_per`` rows, vehicles of different blocks never
+    interact, and ``agent_vehicle`` is ``nb`` blocks of ``A`` slots holding global rows. The
+    obstacle arrays (``obj_*``) are static and shared by every block."""
 
     lanes: LaneTable
     x: np.ndarray
@@ -281,15 +289,15 @@ class SimState:
     target_speed: np.ndarray
     speed_index: np.ndarray  # CAVs; -1 for HVs
     crashed: np.ndarray
-    timer: np.ndarray  # HVs' MOBIL timer
+    timer: np.ndarray  # HVs' MOBIL timer (s)
     present: np.ndarray  # on the road
-    impact: np.ndarray  # [N, 2] pending collision displacement (applied at the next step)
-    has_impact: np.ndarray  # bool [N]
+    impact: np.ndarray  # [n, 2] pending collision displacement (applied at the next step)
+    has_impact: np.ndarray  # bool [n]
     steering: np.ndarray  # last low-level action
     acceleration: np.ndarray
-    agent_vehicle: np.ndarray  # [A] row per agent slot, -1 if none / not alive
+    agent_vehicle: np.ndarray  # [nb * A] row per agent slot, -1 if none / not alive
     target_speeds: np.ndarray  # the CAVs' discrete target speeds
-    obj_x: np.ndarray  # obstacles (road.objects)
+    obj_x: np.ndarray  # static obstacles (road.objects), shared by all blocks
     obj_y: np.ndarray
     obj_heading: np.ndarray
     obj_length: np.ndarray
@@ -300,14 +308,21 @@ class SimState:
     t: float = 0.0
     step: int = 0
     remove_exited: bool = True
+    nb: int = 1
 
     @property
     def n(self) -> int:
+        """Rows in total (``nb * n_per``)."""
         return int(self.x.shape[0])
 
     @property
+    def n_per(self) -> int:
+        return self.n // self.nb
+
+    @property
     def n_agents(self) -> int:
-        return int(self.agent_vehicle.shape[0])
+        """Agent slots per block."""
+        return int(self.agent_vehicle.shape[0]) // self.nb
 
     def copy(self) -> "SimState":
         kw = {f.name: getattr(self, f.name) for f in fields(self)}
@@ -315,8 +330,33 @@ class SimState:
             kw[name] = kw[name].copy()
         return SimState(**kw)
 
+    def tile(self, nb: int) -> "SimState":
+        """A batch of ``nb`` independent copies of this (single) state."""
+        if self.nb != 1:
+            raise ValueError("tile() needs a single state (nb == 1)")
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        for name in _ARRAYS:
+            a = kw[name]
+            kw[name] = np.tile(a, (nb,) + (1,) * (a.ndim - 1))
+        av = self.agent_vehicle
+        offs = np.repeat(np.arange(nb) * self.n, av.shape[0])
+        kw["agent_vehicle"] = np.where(np.tile(av, nb) >= 0, np.tile(av, nb) + offs, -1)
+        kw["nb"] = int(nb)
+        return SimState(**kw)
+
+    def block(self, b: int) -> "SimState":
+        """Block ``b`` of a batch as a single state."""
+        N, A = self.n_per, self.n_agents
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        for name in _ARRAYS:
+            a = kw[name]
+            kw[name] = (a[b * A:(b + 1) * A] if name == "agent_vehicle" else a[b * N:(b + 1) * N]).copy()
+        kw["agent_vehicle"] = np.where(kw["agent_vehicle"] >= 0, kw["agent_vehicle"] - b * N, -1)
+        kw["nb"] = 1
+        return SimState(**kw)
+
     def alive_agents(self) -> np.ndarray:
-        """bool [A]: slots whose CAV is on the road and not crashed (``MergeEnv._alive``)."""
+        """bool [nb * A]: slots whose CAV is on the road and not crashed (``MergeEnv._alive``)."""
         av = self.agent_vehicle
         row = np.where(av >= 0, av, 0)
         return (av >= 0) & self.present[row] & ~self.crashed[row]
@@ -339,27 +379,23 @@ class SimState:
             has = ~np.isnan(impact).any(axis=1)
             imp = np.where(has[:, None], impact, 0.0)
         ox, oy = lt.obstacle
+
+        def arr(v, dtype):
+            return np.array(v, dtype=dtype)  # always a copy
+
         return cls(
             lanes=lt,
-            x=np.asarray(scene.x, dtype=float).copy(),
-            y=np.asarray(scene.y, dtype=float).copy(),
-            heading=np.asarray(scene.heading, dtype=float).copy(),
-            speed=np.asarray(scene.speed, dtype=float).copy(),
-            length=np.asarray(scene.length, dtype=float).copy(),
-            width=np.asarray(scene.width, dtype=float).copy(),
-            kind=np.asarray(scene.kind, dtype=np.int8).copy(),
-            vid=np.asarray(scene.vid, dtype=np.int64).copy(),
-            lane=np.asarray(scene.lane, dtype=np.int64).copy(),
-            target_lane=np.asarray(scene.target_lane, dtype=np.int64).copy(),
-            target_speed=np.asarray(scene.target_speed, dtype=float).copy(),
-            speed_index=np.asarray(scene.speed_index, dtype=np.int64).copy(),
-            crashed=np.asarray(scene.crashed, dtype=bool).copy(),
-            timer=np.asarray(scene.timer, dtype=float).copy(),
-            present=np.ones(n, dtype=bool),
-            impact=imp, has_impact=has,
-            steering=np.zeros(n), acceleration=np.zeros(n),
-            agent_vehicle=np.asarray(scene.agent_vehicle, dtype=np.int64).copy(),
-            target_speeds=np.asarray(scene.target_speeds, dtype=float).copy(),
+            x=arr(scene.x, float), y=arr(scene.y, float), heading=arr(scene.heading, float),
+            speed=arr(scene.speed, float), length=arr(scene.length, float),
+            width=arr(scene.width, float), kind=arr(scene.kind, np.int8),
+            vid=arr(scene.vid, np.int64), lane=arr(scene.lane, np.int64),
+            target_lane=arr(scene.target_lane, np.int64),
+            target_speed=arr(scene.target_speed, float),
+            speed_index=arr(scene.speed_index, np.int64), crashed=arr(scene.crashed, bool),
+            timer=arr(scene.timer, float), present=np.ones(n, dtype=bool),
+            impact=imp, has_impact=has, steering=np.zeros(n), acceleration=np.zeros(n),
+            agent_vehicle=arr(scene.agent_vehicle, np.int64),
+            target_speeds=arr(scene.target_speeds, float),
             obj_x=np.array([ox]), obj_y=np.array([oy]), obj_heading=np.zeros(1),
             obj_length=np.full(1, OBSTACLE_SIZE), obj_width=np.full(1, OBSTACLE_SIZE),
             hv=HVParams.from_dict(scene.hv_params),
@@ -378,83 +414,97 @@ class SimState:
 
 
 # ---------------------------------------------------------------------------------------------
-# Frame context: positions do not change during Road.act(), so the lane coordinates of every
-# object on every lane and the neighbour tables are computed once per frame.
+# Frame context. Positions do not change during Road.act(), so the lane coordinates of every
+# object on every lane, the neighbour tables and the per-vehicle IDM terms are computed once.
+
+
+@functools.lru_cache(maxsize=64)
+def _not_self(N: int, K: int) -> np.ndarray:
+    return ~np.eye(N, K, dtype=bool)
 
 
 class _Ctx:
-    __slots__ = ("N", "M", "ox", "oy", "ov", "oc", "os", "S", "LAT", "front", "rear")
+    __slots__ = ("BN", "ox", "ov", "oc", "os", "ovx", "ovy", "x0e", "free", "gap0", "front",
+                 "rear")
 
     def __init__(self, st: SimState):
-        lt = st.lanes
-        N = st.n
-        self.N = N
+        lt, hp = st.lanes, st.hv
+        B, N, Mo = st.nb, st.n_per, st.obj_x.shape[0]
+        BN = B * N
+        self.BN = BN
+        L = lt.n
         self.ox = np.concatenate([st.x, st.obj_x])
-        self.oy = np.concatenate([st.y, st.obj_y])
         oh = np.concatenate([st.heading, st.obj_heading])
-        self.ov = np.concatenate([st.speed, np.zeros(st.obj_x.shape[0])])
+        self.ov = np.concatenate([st.speed, np.zeros(Mo)])
         self.oc, self.os = np.cos(oh), np.sin(oh)
-        M = self.ox.shape[0]
-        self.M = M
-        S, LAT = lt.local(self.ox, self.oy)  # [L, M]
-        self.S, self.LAT = S, LAT
+        self.ovx, self.ovy = self.ov * self.oc, self.ov * self.os
+        # Road.neighbour_vehicles(vehicle e, lane L) for every e and L, over the vehicles of e's
+        # block then the objects, on_lane(margin=1) in L's local coordinates. front: s_e <= s_o,
+        # smallest s_o, a later object wins ties; rear: s_o < s_e, largest s_o, first wins ties.
+        S, LAT = lt.local(np.concatenate([st.x, st.obj_x]), np.concatenate([st.y, st.obj_y]))
         on = ((np.abs(LAT) <= lt.width[:, None] / 2 + NEIGHBOUR_MARGIN)
               & (-LANE_VEHICLE_LENGTH <= S) & (S < lt.length[:, None] + LANE_VEHICLE_LENGTH))
-        on[:, :N] &= st.present[None, :]
-        # Road.neighbour_vehicles(vehicle e, lane L) for every e and L, over vehicles + objects:
-        # front: s_e <= s_o, smallest s_o, a later object wins ties; rear: s_o < s_e, largest,
-        # the first wins ties.
-        se = S[:, :N, None]  # [L, N, 1]
-        so = S[:, None, :]  # [L, 1, M]
-        cand = on[:, None, :] & ~np.eye(N, M, dtype=bool)[None]
-        fr = cand & (se <= so)
-        val = np.where(fr, so, np.inf)[:, :, ::-1]
-        fi = M - 1 - np.argmin(val, axis=2)
-        self.front = np.where(fr.any(axis=2), fi, -1)  # [L, N]
-        rr = cand & (so < se)
-        val = np.where(rr, so, -np.inf)
-        self.rear = np.where(rr.any(axis=2), np.argmax(val, axis=2), -1)
+        on[:, :BN] &= st.present
+        K = N + Mo
+        if B == 1:
+            so = S[:, None, :]
+            onk = on[:, None, :]
+        else:
+            so = np.concatenate([S[:, :BN].reshape(L, B, N),
+                                 np.broadcast_to(S[:, None, BN:], (L, B, Mo))], axis=2)
+            onk = np.concatenate([on[:, :BN].reshape(L, B, N),
+                                  np.broadcast_to(on[:, None, BN:], (L, B, Mo))], axis=2)
+        se = so[:, :, :N, None]  # [L, B, N, 1]
+        so4 = so[:, :, None, :]  # [L, B, 1, K]
+        cand = onk[:, :, None, :] & _not_self(N, K)
+        fr = cand & (se <= so4)
+        val = np.where(fr, so4, np.inf)[..., ::-1]
+        fk = K - 1 - np.argmin(val, axis=3)
+        fk = np.where(fr.any(axis=3), fk, -1)
+        rr = cand & (so4 < se)
+        rk = np.argmax(np.where(rr, so4, -np.inf), axis=3)
+        rk = np.where(rr.any(axis=3), rk, -1)
+        base = (np.arange(B) * N)[None, :, None]
+        self.front = np.where(fk < 0, -1, np.where(fk < N, fk + base, BN + fk - N)).reshape(L, BN)
+        self.rear = np.where(rk < 0, -1, np.where(rk < N, rk + base, BN + rk - N)).reshape(L, BN)
+        # IDM terms of each vehicle as an ego (its own lane's speed limit and coordinates).
+        A = hp.COMFORT_ACC_MAX
+        v0 = np.clip(st.target_speed, 0, lt.speed_limit[st.lane])
+        self.free = A * (1 - np.power(np.maximum(st.speed, 0) / np.abs(not_zero(v0)), hp.DELTA))
+        self.gap0 = hp.DISTANCE_WANTED + st.speed * hp.TIME_WANTED
+        self.x0e = lt.x0[st.lane]
+
+
+def _two_sqrt_ab(hp: HVParams) -> float:
+    return 2 * np.sqrt(-hp.COMFORT_ACC_MAX * hp.COMFORT_ACC_MIN)
+
+
+def _desired_gap(st: SimState, ctx: _Ctx, e: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """``IDMVehicle.desired_gap(e, f)`` (projected)."""
+    ce, se = ctx.oc[e], ctx.os[e]
+    dv = (ctx.ovx[e] - ctx.ovx[f]) * ce + (ctx.ovy[e] - ctx.ovy[f]) * se
+    return ctx.gap0[e] + ctx.ov[e] * dv / _two_sqrt_ab(st.hv)
 
 
 def _idm(st: SimState, ctx: _Ctx, ego: np.ndarray, front: np.ndarray) -> np.ndarray:
     """``IDMVehicle.acceleration(ego_vehicle=ego, front_vehicle=front)`` with the HVs'
     parameters; ego/front index vehicles then objects, -1 = None. 0 for no ego or an obstacle."""
-    hp = st.hv
-    A = hp.COMFORT_ACC_MAX
-    valid = (ego >= 0) & (ego < ctx.N)
+    valid = (ego >= 0) & (ego < ctx.BN)
     e = np.where(valid, ego, 0)
-    lane_e = st.lane[e]
-    v0 = np.clip(st.target_speed[e], 0, st.lanes.speed_limit[lane_e])
-    v = st.speed[e]
-    acc = A * (1 - np.power(np.maximum(v, 0) / np.abs(not_zero(v0)), hp.DELTA))
     hasf = front >= 0
     f = np.where(hasf, front, 0)
-    x0 = st.lanes.x0[lane_e]
-    d = (ctx.ox[f] - x0) - (st.x[e] - x0)
-    ce, se = ctx.oc[e], ctx.os[e]
-    vf = ctx.ov[f]
-    dv = (v * ce - vf * ctx.oc[f]) * ce + (v * se - vf * ctx.os[f]) * se
-    ab = -hp.COMFORT_ACC_MAX * hp.COMFORT_ACC_MIN
-    d_star = hp.DISTANCE_WANTED + v * hp.TIME_WANTED + v * dv / (2 * np.sqrt(ab))
-    acc = np.where(hasf, acc - A * np.power(d_star / not_zero(d), 2), acc)
+    x0 = ctx.x0e[e]
+    d = (ctx.ox[f] - x0) - (ctx.ox[e] - x0)
+    q = _desired_gap(st, ctx, e, f) / not_zero(d)
+    acc = ctx.free[e] - np.where(hasf, st.hv.COMFORT_ACC_MAX * (q * q), 0.0)
     return np.where(valid, acc, 0.0)
-
-
-def _desired_gap(st: SimState, ctx: _Ctx, ego: np.ndarray, front: np.ndarray) -> np.ndarray:
-    hp = st.hv
-    v = st.speed[ego]
-    ce, se = ctx.oc[ego], ctx.os[ego]
-    vf = ctx.ov[front]
-    dv = (v * ce - vf * ctx.oc[front]) * ce + (v * se - vf * ctx.os[front]) * se
-    ab = -hp.COMFORT_ACC_MAX * hp.COMFORT_ACC_MIN
-    return hp.DISTANCE_WANTED + v * hp.TIME_WANTED + v * dv / (2 * np.sqrt(ab))
 
 
 def _follow_road(st: SimState, mask: np.ndarray) -> None:
     """``ControlledVehicle.follow_road`` for the rows in ``mask`` (in place on target_lane):
     past ``length - VEHICLE_LENGTH / 2`` of the target lane, switch to ``next_lane``."""
     lt = st.lanes
-    tl = st.target_lane
+    tl = st.target_lane.copy()
     s = st.x - lt.x0[tl]  # target lane longitudinal
     need = mask & (s > lt.length[tl] - LANE_VEHICLE_LENGTH / 2)
     if not need.any():
@@ -469,14 +519,14 @@ def _follow_road(st: SimState, mask: np.ndarray) -> None:
         long, _ = lt.local(st.x[r], st.y[r], np.full(r.shape, L))
         px = lt.x0[L] + long
         py = lt.y0[L] + (lt.amp[L] * np.sin(lt.puls[L] * long + lt.phase[L]) if lt.sine[L]
-                         else 0.0) * np.ones(r.shape)
+                         else np.zeros(r.shape))
         best_lane = np.full(r.shape, -1, dtype=np.int64)
         best_d = np.full(r.shape, np.inf)
-        for road_lanes in roads:
-            if len(road_lanes) == lt.road_n[L]:
+        for road_lanes in roads:  # next_lane: the next road whose chosen lane is closest
+            if len(road_lanes) == lt.road_n[L]:  # same lane count: keep the lane id
                 cand = np.full(r.shape, road_lanes[lt.lid[L]])
                 dist = lane_distance_l1(lt, int(road_lanes[lt.lid[L]]), px, py)
-            else:
+            else:  # the closest lane (first minimum)
                 ds = np.stack([lane_distance_l1(lt, int(l), px, py) for l in road_lanes])
                 k = np.argmin(ds, axis=0)
                 cand = road_lanes[k]
@@ -491,14 +541,14 @@ def _steering(st: SimState, rows: np.ndarray) -> np.ndarray:
     """``ControlledVehicle.steering_control(target_lane)`` for ``rows``."""
     lt = st.lanes
     tl = st.target_lane[rows]
-    x, y, v, h = st.x[rows], st.y[rows], st.speed[rows], st.heading[rows]
-    long, lat = lt.local(x, y, tl)
+    v, h = st.speed[rows], st.heading[rows]
+    long, lat = lt.local(st.x[rows], st.y[rows], tl)
     fut = lt.heading_at(long + v * TAU_PURSUIT, tl)
-    lat_cmd = -KP_LATERAL * lat
-    head_cmd = np.arcsin(np.clip(lat_cmd / not_zero(v), -1, 1))
+    nz = not_zero(v)
+    head_cmd = np.arcsin(np.clip(-KP_LATERAL * lat / nz, -1, 1))
     head_ref = fut + np.clip(head_cmd, -np.pi / 4, np.pi / 4)
     rate = KP_HEADING * wrap_to_pi(head_ref - h)
-    slip = np.arcsin(np.clip(st.length[rows] / 2 / not_zero(v) * rate, -1, 1))
+    slip = np.arcsin(np.clip(st.length[rows] / 2 / nz * rate, -1, 1))
     steer = np.arctan(2 * np.tan(slip))
     return np.clip(steer, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
 
@@ -514,10 +564,11 @@ def speed_to_index(speed: np.ndarray, target_speeds: np.ndarray) -> np.ndarray:
 # The CAVs' meta-actions
 
 
-def _apply_actions_inplace(st: SimState, actions: np.ndarray) -> None:
+def _apply_actions_inplace(st: SimState, actions) -> None:
     a = np.asarray(actions).reshape(-1)
-    if a.shape[0] != st.n_agents:
-        raise ValueError(f"actions: expected {st.n_agents} (one per agent slot), got {a.shape[0]}")
+    if a.shape[0] != st.agent_vehicle.shape[0]:
+        raise ValueError(f"actions: expected {st.agent_vehicle.shape[0]} (one per agent slot"
+                         f"{' per block' if st.nb > 1 else ''}), got {a.shape[0]}")
     if ((a < 0) | (a >= N_ACTIONS)).any():
         raise ValueError(f"actions={a.tolist()}: each must be in 0..{N_ACTIONS - 1}")
     alive = st.alive_agents()
@@ -572,35 +623,31 @@ def _act_inplace(st: SimState) -> None:
     tgt_pre = st.target_lane.copy()
     _follow_road(st, ctl)
 
-    # ---- MOBIL (IDMVehicle.change_lane_policy)
+    # ---- MOBIL (IDMVehicle.change_lane_policy + mobil), all firing HVs and both sides at once
     changing = hv_act & (st.lane != st.target_lane)
-    fire = hv_act & ~changing & (hp.LANE_CHANGE_DELAY < st.timer)
+    fire = hv_act & ~changing & (hp.LANE_CHANGE_DELAY < st.timer)  # utils.do_every
     if fire.any():
         st.timer[fire] = 0.0
         e = np.flatnonzero(fire)
+        F = e.shape[0]
         lane_e = st.lane[e]
-        op = ctx.front[lane_e, e]
-        of = ctx.rear[lane_e, e]
-        self_a = _idm(st, ctx, e, op)
-        of_a = _idm(st, ctx, of, e)
-        of_pred_a = _idm(st, ctx, of, op)
+        op, of = ctx.front[lane_e, e], ctx.rear[lane_e, e]
+        cl, cr = lt.side_left[lane_e], lt.side_right[lane_e]
+        cli, cri = np.where(cl >= 0, cl, 0), np.where(cr >= 0, cr, 0)
+        npl, nfl = ctx.front[cli, e], ctx.rear[cli, e]
+        npr, nfr = ctx.front[cri, e], ctx.rear[cri, e]
+        egos = np.concatenate([e, of, of, nfl, nfl, e, nfr, nfr, e])
+        fronts = np.concatenate([op, e, op, npl, e, npl, npr, e, npr])
+        acc = _idm(st, ctx, egos, fronts).reshape(9, F)
+        self_a, of_a, of_pred_a = acc[0], acc[1], acc[2]
         moving = np.abs(st.speed[e]) >= 1
-        new_t = st.target_lane[e].copy()
-        for side in (lt.side_left, lt.side_right):
-            c = side[lane_e]
+        new_t = st.target_lane[e]
+        for c, (nf_a, nf_pred_a, self_pred_a) in ((cl, acc[3:6]), (cr, acc[6:9])):
             ok = (c >= 0) & moving & reachable(lt, c, st.x[e], st.y[e])
-            if not ok.any():
-                continue
-            ci = np.where(c >= 0, c, 0)
-            np_ = ctx.front[ci, e]
-            nf = ctx.rear[ci, e]
-            nf_a = _idm(st, ctx, nf, np_)
-            nf_pred_a = _idm(st, ctx, nf, e)
             ok &= ~(nf_pred_a < -hp.LANE_CHANGE_MAX_BRAKING_IMPOSED)
-            self_pred_a = _idm(st, ctx, e, np_)
             jerk = self_pred_a - self_a + hp.POLITENESS * (nf_pred_a - nf_a + of_pred_a - of_a)
             ok &= ~(jerk < hp.LANE_CHANGE_MIN_ACC_GAIN)
-            new_t = np.where(ok, c, new_t)
+            new_t = np.where(ok, c, new_t)  # left then right: right wins if both pass
         st.target_lane[e] = new_t
 
     # ---- abort rule, sequential in row order: a lane change on the same road is aborted if
@@ -610,10 +657,11 @@ def _act_inplace(st: SimState) -> None:
     abort = changing & (lt.road[st.lane] == lt.road[st.target_lane])
     if abort.any():
         idx = np.arange(N)
+        blk = idx // st.n_per
         for j in np.flatnonzero(abort):
             tj = st.target_lane[j]
             seen = np.where(idx < j, st.target_lane, tgt_pre)
-            cand = st.present & (idx != j) & (st.lane != tj) & (seen == tj)
+            cand = st.present & (blk == blk[j]) & (idx != j) & (st.lane != tj) & (seen == tj)
             if not cand.any():
                 continue
             v = np.flatnonzero(cand)
@@ -630,11 +678,10 @@ def _act_inplace(st: SimState) -> None:
     st.acceleration[cav] = KP_A * (st.target_speed[cav] - st.speed[cav])
     h = np.flatnonzero(hv_act)
     if h.size:
-        acc = _idm(st, ctx, h, ctx.front[st.lane[h], h])
-        chg = st.lane[h] != st.target_lane[h]
-        if chg.any():
-            acc_t = _idm(st, ctx, h, ctx.front[st.target_lane[h], h])
-            acc = np.where(chg, np.minimum(acc, acc_t), acc)
+        lh, th = st.lane[h], st.target_lane[h]
+        acc = _idm(st, ctx, np.concatenate([h, h]),
+                   np.concatenate([ctx.front[lh, h], ctx.front[th, h]])).reshape(2, -1)
+        acc = np.where(lh != th, np.minimum(acc[0], acc[1]), acc[0])
         st.acceleration[h] = np.clip(acc, -hp.ACC_MAX, hp.ACC_MAX)
 
 
@@ -644,122 +691,130 @@ def _act_inplace(st: SimState) -> None:
 
 def _polygons(x, y, heading, length, width) -> np.ndarray:
     """``RoadObject.polygon()`` without the closing point: [P, 4, 2]."""
-    hl, hw = length / 2, width / 2
-    px = np.stack([-hl, -hl, hl, hl], axis=1)
-    py = np.stack([-hw, hw, hw, -hw], axis=1)
+    hl, hw = (length / 2)[:, None], (width / 2)[:, None]
+    px = np.concatenate([-hl, -hl, hl, hl], axis=1)
+    py = np.concatenate([-hw, hw, hw, -hw], axis=1)
     c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
     return np.stack([c * px - s * py + x[:, None], s * px + c * py + y[:, None]], axis=2)
 
 
+_EDGE_END = np.array([1, 2, 3, 0, 5, 6, 7, 4])  # p2 of each edge, a's 4 corners then b's
+
+
 def _sat(pa: np.ndarray, pb: np.ndarray, da: np.ndarray, db: np.ndarray):
-    """``utils.are_polygons_intersecting`` for P pairs of 4-gons at once.
+    """``utils.are_polygons_intersecting`` for P pairs of 4-gons at once: separating axes (the
+    edge normals of a then b), static overlap, overlap swept by the relative displacement, and
+    the translation along the axis of least |distance| (first minimum), pointing from b to a.
 
     Returns (intersecting [P], will_intersect [P], translation [P, 2])."""
     P = pa.shape[0]
-    # 8 axes: the edges of a, then of b (p1 -> p2 with the closing edge last).
-    ea = np.roll(pa, -1, axis=1) - pa
-    eb = np.roll(pb, -1, axis=1) - pb
-    e = np.concatenate([ea, eb], axis=1)  # [P, 8, 2]
-    normal = np.stack([-e[..., 1], e[..., 0]], axis=2)
-    normal = normal / np.sqrt((normal ** 2).sum(axis=2, keepdims=True))
-    proj_a = np.einsum("pkd,pid->pki", normal, pa)  # [P, 8, 4]
-    proj_b = np.einsum("pkd,pid->pki", normal, pb)
-    min_a, max_a = proj_a.min(axis=2), proj_a.max(axis=2)
-    min_b, max_b = proj_b.min(axis=2), proj_b.max(axis=2)
-
-    def interval(mna, mxa, mnb, mxb):
-        return np.where(mna < mnb, mnb - mxa, mna - mxb)
-
-    intersecting = ~(interval(min_a, max_a, min_b, max_b) > 0).any(axis=1)
-    vp = np.einsum("pkd,pd->pk", normal, da - db)
-    min_a2 = np.where(vp < 0, min_a + vp, min_a)
-    max_a2 = np.where(vp < 0, max_a, max_a + vp)
-    dist = interval(min_a2, max_a2, min_b, max_b)
-    will = ~(dist > 0).any(axis=1)
-    k = np.argmin(np.abs(dist), axis=1)
+    pts = np.concatenate([pa, pb], axis=1)  # [P, 8, 2]: a's corners then b's
+    e = pts[:, _EDGE_END] - pts  # edges p1 -> p2, a then b
+    normal = np.stack([-e[..., 1], e[..., 0]], axis=2)  # [P, 8, 2]
+    normal /= np.sqrt((normal * normal).sum(axis=2, keepdims=True))
+    proj = (normal @ pts.transpose(0, 2, 1)).reshape(P, 8, 2, 4)  # [P, axis, polygon, corner]
+    mn, mx = proj.min(axis=3), proj.max(axis=3)
+    min_a, max_a, min_b, max_b = mn[..., 0], mx[..., 0], mn[..., 1], mx[..., 1]
+    static = np.where(min_a < min_b, min_b - max_a, min_a - max_b)
+    intersecting = (static <= 0).all(axis=1)
+    vp = normal @ (da - db)[:, :, None]  # [P, 8, 1]
+    vp = vp[..., 0]
+    neg = vp < 0
+    min_a2 = np.where(neg, min_a + vp, min_a)
+    max_a2 = np.where(neg, max_a, max_a + vp)
+    dist = np.where(min_a2 < min_b, min_b - max_a2, min_a2 - max_b)
+    will = (dist <= 0).all(axis=1)
     ar = np.arange(P)
+    k = np.argmin(np.abs(dist), axis=1)
     nk = normal[ar, k]
-    dc = pa.mean(axis=1) - pb.mean(axis=1)
+    dc = (pa.sum(axis=1) - pb.sum(axis=1)) * 0.25  # centre difference (sign only)
     sign = np.where((dc * nk).sum(axis=1) > 0, 1.0, -1.0)
-    translation = np.abs(dist[ar, k])[:, None] * sign[:, None] * nk
+    translation = (np.abs(dist[ar, k]) * sign)[:, None] * nk
     return intersecting, will, translation
 
 
 @functools.lru_cache(maxsize=64)
-def _pairs(N: int, M_obj: int):
-    """Collision pairs in ``Road.step`` order: for each i, (i, j > i) then (i, object)."""
+def _pairs(B: int, N: int, M_obj: int):
+    """Collision pairs in ``Road.step`` order within each block: for each i, (i, j > i) then
+    (i, object). Objects are indexed after all B * N vehicles."""
     a, b = [], []
-    for i in range(N):
-        a += [i] * (N - 1 - i + M_obj)
-        b += list(range(i + 1, N)) + list(range(N, N + M_obj))
+    for blk in range(B):
+        o = blk * N
+        for i in range(N):
+            a += [o + i] * (N - 1 - i + M_obj)
+            b += list(range(o + i + 1, o + N)) + list(range(B * N, B * N + M_obj))
     return np.array(a, dtype=np.int64), np.array(b, dtype=np.int64)
 
 
 def _step_inplace(st: SimState, dt: float) -> None:
-    N = st.n
-    if N == 0:
+    if st.n == 0:
         return
     pres = st.present
-    is_hv = st.kind == HV
-    st.timer[pres & is_hv] += dt  # IDMVehicle.step
-    # Vehicle.clip_actions
-    steer = np.where(st.crashed, 0.0, st.steering)
-    acc = np.where(st.crashed, -1.0 * st.speed, st.acceleration)
-    acc = np.where(st.speed > MAX_SPEED, np.minimum(acc, 1.0 * (MAX_SPEED - st.speed)),
-                   np.where(st.speed < MIN_SPEED, np.maximum(acc, 1.0 * (MIN_SPEED - st.speed)),
-                            acc))
+    st.timer = np.where(pres & (st.kind == HV), st.timer + dt, st.timer)  # IDMVehicle.step
+    # Vehicle.clip_actions: a crashed vehicle brakes to a stop, straight.
+    crashed = st.crashed
+    steer = np.where(crashed, 0.0, st.steering)
+    v = st.speed
+    acc = np.where(crashed, -1.0 * v, st.acceleration)
+    acc = np.where(v > MAX_SPEED, np.minimum(acc, 1.0 * (MAX_SPEED - v)),
+                   np.where(v < MIN_SPEED, np.maximum(acc, 1.0 * (MIN_SPEED - v)), acc))
     st.steering = np.where(pres, steer, st.steering)
     st.acceleration = np.where(pres, acc, st.acceleration)
+    # Vehicle.step: kinematic bicycle, then the pending impact.
     beta = np.arctan(1 / 2 * np.tan(steer))
-    v = st.speed
     hb = st.heading + beta
     nx = st.x + v * np.cos(hb) * dt
     ny = st.y + v * np.sin(hb) * dt
     imp = pres & st.has_impact
-    nx = np.where(imp, nx + st.impact[:, 0], nx)
-    ny = np.where(imp, ny + st.impact[:, 1], ny)
+    if imp.any():
+        nx = np.where(imp, nx + st.impact[:, 0], nx)
+        ny = np.where(imp, ny + st.impact[:, 1], ny)
+        st.crashed = crashed | imp
+        st.has_impact = st.has_impact & ~imp
     nh = st.heading + v * np.sin(beta) / (st.length / 2) * dt
-    nv = st.speed + acc * dt
     st.x = np.where(pres, nx, st.x)
     st.y = np.where(pres, ny, st.y)
     st.heading = np.where(pres, nh, st.heading)
-    st.speed = np.where(pres, nv, st.speed)
-    st.crashed = st.crashed | imp
-    st.has_impact = st.has_impact & ~imp
+    st.speed = np.where(pres, v + acc * dt, v)
     # on_state_update
-    lanes = closest_lane(st.lanes, st.x, st.y, st.heading)
-    st.lane = np.where(pres, lanes, st.lane)
+    st.lane = np.where(pres, closest_lane(st.lanes, st.x, st.y, st.heading), st.lane)
     _collisions(st, dt)
 
 
 def _collisions(st: SimState, dt: float) -> None:
-    N = st.n
-    Mo = st.obj_x.shape[0]
-    ia, ib = _pairs(N, Mo)
+    """``Road.step``'s pairwise ``handle_collisions``: vehicles i < j, then each vehicle with
+    the obstacle; spherical pre-check with the first object's speed, then separating axes."""
+    B, N, Mo = st.nb, st.n_per, st.obj_x.shape[0]
+    ia, ib = _pairs(B, N, Mo)
     if ia.size == 0:
         return
     ox = np.concatenate([st.x, st.obj_x])
     oy = np.concatenate([st.y, st.obj_y])
-    oh = np.concatenate([st.heading, st.obj_heading])
-    ov = np.concatenate([st.speed, np.zeros(Mo)])
     ol = np.concatenate([st.length, st.obj_length])
     ow = np.concatenate([st.width, st.obj_width])
     opres = np.concatenate([st.present, np.ones(Mo, dtype=bool)])
-    diag = np.sqrt(ol ** 2 + ow ** 2)
+    half_diag = np.sqrt(ol ** 2 + ow ** 2) / 2
     dx, dy = ox[ib] - ox[ia], oy[ib] - oy[ia]
-    near = opres[ia] & opres[ib] & ~(np.sqrt(dx * dx + dy * dy)
-                                      > (diag[ia] + diag[ib]) / 2 + ov[ia] * dt)
+    # RoadObject._is_colliding: norm > (diag_a + diag_b) / 2 + speed_a * dt -> no collision
+    reach = (half_diag[ia] * 2 + half_diag[ib] * 2) / 2 + st.speed[ia] * dt
+    near = opres[ia] & opres[ib] & ~(np.sqrt(dx * dx + dy * dy) > reach)
     if not near.any():
         return
     a, b = ia[near], ib[near]
-    poly = _polygons(ox, oy, oh, ol, ow)
-    oc, os_ = np.cos(oh), np.sin(oh)
-    disp = np.stack([ov * oc * dt, ov * os_ * dt], axis=1)
+    used = np.unique(np.concatenate([a, b]))
+    oh = np.concatenate([st.heading, st.obj_heading])
+    ov = np.concatenate([st.speed, np.zeros(Mo)])
+    poly = np.zeros((ox.shape[0], 4, 2))
+    poly[used] = _polygons(ox[used], oy[used], oh[used], ol[used], ow[used])
+    disp = np.zeros((ox.shape[0], 2))
+    disp[used, 0] = ov[used] * np.cos(oh[used]) * dt
+    disp[used, 1] = ov[used] * np.sin(oh[used]) * dt
     inter, will, trans = _sat(poly[a], poly[b], disp[a], disp[b])
     # handle_collisions in pair order: impacts are assigned (the last pair wins), crashes OR-ed.
+    BN = B * N
     for k in np.flatnonzero(will):
         i, j = a[k], b[k]
-        if j >= N:  # other is an Obstacle
+        if j >= BN:  # the other is an Obstacle: the vehicle takes the whole transition
             st.impact[i] = trans[k]
             st.has_impact[i] = True
         else:
@@ -768,7 +823,7 @@ def _collisions(st: SimState, dt: float) -> None:
             st.has_impact[i] = st.has_impact[j] = True
         if inter[k]:
             st.crashed[i] = True
-            if j < N:
+            if j < BN:
                 st.crashed[j] = True
 
 
@@ -795,16 +850,15 @@ def _step_decision_inplace(st: SimState, actions) -> None:
         st.t += st.dt
     st.step += 1
     if st.remove_exited:
-        gone = st.present & (st.x > st.lanes.road_end)
-        st.present &= ~gone
+        st.present &= ~(st.x > st.lanes.road_end)
     # MergeEnv._alive: a slot whose CAV crashed or left stops acting.
-    alive = st.alive_agents()
-    st.agent_vehicle = np.where(alive, st.agent_vehicle, -1)
+    st.agent_vehicle = np.where(st.alive_agents(), st.agent_vehicle, -1)
 
 
 def step_decision(state: SimState, actions) -> SimState:
     """One decision step as ``MergeEnv.step(actions)`` does it: the alive agents' meta-actions,
-    then ``frames`` simulation frames, then the removal of vehicles past the road's end."""
+    then ``frames`` simulation frames, then the removal of vehicles past the road's end.
+    ``actions``: [A] (or [nb, A] for a batch)."""
     st = state.copy()
     _step_decision_inplace(st, actions)
     return st
@@ -812,9 +866,10 @@ def step_decision(state: SimState, actions) -> SimState:
 
 @dataclass
 class Trajectory:
-    """States at decision steps 0..T (row 0 = the start). Arrays [T+1, N] in the state's rows."""
+    """States at decision steps 0..T (index 0 = the start), per vehicle row: arrays [T+1, N]
+    (or [T+1, B, N] for a batch of B action sets)."""
 
-    t: np.ndarray
+    t: np.ndarray  # [T+1]
     x: np.ndarray
     y: np.ndarray
     speed: np.ndarray
@@ -823,11 +878,11 @@ class Trajectory:
     target_lane: np.ndarray
     crashed: np.ndarray
     present: np.ndarray
-    vid: np.ndarray
-    kind: np.ndarray
-    length: np.ndarray
-    agent_vehicle: np.ndarray  # [A] at the start
-    actions: np.ndarray  # [T, A] the actions applied at each decision
+    vid: np.ndarray  # [N]
+    kind: np.ndarray  # [N]
+    length: np.ndarray  # [N]
+    agent_vehicle: np.ndarray  # [A] rows at the start (per block, local rows)
+    actions: np.ndarray  # [T, A] (or [T, B, A]) actions applied at each decision
     final: SimState | None = None
 
     @property
@@ -839,38 +894,55 @@ FOLLOW_UPS = ("idle", "repeat")
 
 
 def predict(scene_or_state, actions, n_steps: int, follow_up: str = "idle") -> Trajectory:
-    """Roll the physics ``n_steps`` decisions ahead from a Scene or SimState.
+    """Roll the physics ``n_steps`` decisions ahead from a Scene or a single SimState.
 
-    CAVs take ``actions`` [A] at the first decision, then IDLE (``follow_up="idle"``) or the same
-    actions again (``"repeat"``); HVs follow IDM + MOBIL throughout."""
+    CAVs take ``actions`` at the first decision, then IDLE (``follow_up="idle"``) or the same
+    actions again (``"repeat"``); HVs follow IDM + MOBIL throughout. ``actions`` [A] gives arrays
+    [T+1, N]; [B, A] rolls B action sets at once (one batched state) and gives [T+1, B, N]."""
     if follow_up not in FOLLOW_UPS:
         raise ValueError(f"follow_up={follow_up!r}: allowed values are {', '.join(FOLLOW_UPS)}")
     st = (scene_or_state.copy() if isinstance(scene_or_state, SimState)
           else SimState.from_scene(scene_or_state))
-    a0 = np.asarray(actions, dtype=np.int64).reshape(-1)
-    T, N = int(n_steps), st.n
-    out = {k: np.empty((T + 1, N)) for k in ("x", "y", "speed", "heading")}
-    lane = np.empty((T + 1, N), dtype=np.int64)
-    tlane = np.empty((T + 1, N), dtype=np.int64)
-    crashed = np.empty((T + 1, N), dtype=bool)
-    present = np.empty((T + 1, N), dtype=bool)
-    t = np.empty(T + 1)
-    acts = np.empty((T, st.n_agents), dtype=np.int64)
+    if st.nb != 1:
+        raise ValueError("predict() takes a single state; pass a [B, A] action array to batch")
+    acts = np.asarray(actions, dtype=np.int64)
+    batched = acts.ndim == 2
+    B = acts.shape[0] if batched else 1
+    A = st.n_agents
+    if acts.shape[-1] != A:
+        raise ValueError(f"actions: expected [{A}] or [B, {A}], got {list(acts.shape)}")
     agent_vehicle = st.agent_vehicle.copy()
+    N = st.n
+    if batched:
+        st = st.tile(B)
+    a0 = acts.reshape(-1)
+    T = int(n_steps)
+    shape = (T + 1, B * N)
+    x, y, sp, hd = (np.empty(shape) for _ in range(4))
+    lane, tlane = np.empty(shape, dtype=np.int64), np.empty(shape, dtype=np.int64)
+    crashed, present = np.empty(shape, dtype=bool), np.empty(shape, dtype=bool)
+    t = np.empty(T + 1)
+    applied = np.empty((T, B * A), dtype=np.int64)
     idle = np.full_like(a0, IDLE)
 
     def record(k):
-        out["x"][k], out["y"][k], out["speed"][k], out["heading"][k] = st.x, st.y, st.speed, st.heading
+        x[k], y[k], sp[k], hd[k] = st.x, st.y, st.speed, st.heading
         lane[k], tlane[k], crashed[k], present[k], t[k] = (st.lane, st.target_lane, st.crashed,
                                                            st.present, st.t)
 
     record(0)
     for k in range(T):
         a = a0 if (k == 0 or follow_up == "repeat") else idle
-        acts[k] = a
+        applied[k] = a
         _step_decision_inplace(st, a)
         record(k + 1)
-    return Trajectory(t=t, x=out["x"], y=out["y"], speed=out["speed"], heading=out["heading"],
-                      lane=lane, target_lane=tlane, crashed=crashed, present=present,
-                      vid=st.vid.copy(), kind=st.kind.copy(), length=st.length.copy(),
-                      agent_vehicle=agent_vehicle, actions=acts, final=st)
+    out = (T + 1, B, N) if batched else (T + 1, N)
+
+    def r(arr):
+        return arr.reshape(out)
+
+    return Trajectory(t=t, x=r(x), y=r(y), speed=r(sp), heading=r(hd), lane=r(lane),
+                      target_lane=r(tlane), crashed=r(crashed), present=r(present),
+                      vid=st.vid[:N].copy(), kind=st.kind[:N].copy(), length=st.length[:N].copy(),
+                      agent_vehicle=agent_vehicle,
+                      actions=applied.reshape((T, B, A) if batched else (T, A)), final=st)

@@ -436,7 +436,7 @@ class Enhancer:
         in_chain = self._chain_members(scene, geo)
 
         front, rear = self._nearest(scene, geo, e, in_chain[chain])
-        headway = front.dx if front is not None else cfg.headway_default
+        headway = self._headway_of(scene, geo, e, in_chain)
         ego_lane = LaneInfo(geo.ids[lane_row], geo.name[lane_row], "ego", True)
 
         # adjacent lanes (same segment, index -1 = left, +1 = right)
@@ -555,6 +555,8 @@ class Enhancer:
         )
 
     def _headway_of(self, scene: Scene, geo: RoadGeometry, r: int, in_chain: dict[str, list[int]]) -> float:
+        """Centre-to-centre distance to the nearest vehicle ahead in the chain, capped at
+        ``headway_default`` (lineage: 60 m when there is none)."""
         x = float(scene.x[r])
         best = self.cfg.headway_default
         for o in in_chain[geo.chain[int(scene.lane[r])]]:

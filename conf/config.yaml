@@ -1,0 +1,25 @@
+# ldpd: python -m ldpd.run algo=mappo scenario=2 density=medium
+# Values here; types and the full list of keys in ldpd.config (the "ldpd_schema" node).
+defaults:
+  - ldpd_schema
+  - algo: maa2c
+  - scenario: "1"
+  - density: easy
+  - teacher: none
+  - logger: csv
+  - experiment: paper
+  - _self_
+
+seed: 0
+threads: 1
+
+hydra:
+  run:
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${algo.name}_s${env.scenario}_${env.density}_seed${seed}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
+    subdir: ${hydra.job.num}_${algo.name}_s${env.scenario}_${env.density}_seed${seed}
+  job:
+    env_set:
+      OMP_NUM_THREADS: "1"
+      MKL_NUM_THREADS: "1"

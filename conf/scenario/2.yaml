@@ -1,0 +1,4 @@
+# @package _global_
+# Scenario 2: two main lanes + ramp (README).
+env:
+  scenario: 2

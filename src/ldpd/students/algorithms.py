@@ -1,0 +1,211 @@
+"""The students' algorithms: MAA2C, MAPPO, MAACKTR as small classes over one update routine.
+
+Every algorithm builds its loss (a TorchRL loss module with the keys of the env's agent group
+and ``("agents", "alive")`` as the loss mask) and its optimisers; ``Algorithm.update`` is the
+one update all share (CleanRL / TorchRL sota style: advantage once per batch, then epochs of
+minibatches). The teacher's KL term plugs in through ``ldpd.students.distill.kl_to_teacher``.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from .distill import kl_to_teacher
+from .networks import ACTOR_KEYS
+
+LOSS_KEYS = dict(
+    action=ACTOR_KEYS["action"],
+    sample_log_prob=ACTOR_KEYS["log_prob"],
+    value=ACTOR_KEYS["value"],
+    reward=("agents", "reward"),
+    done=("agents", "done"),
+    terminated=("agents", "terminated"),
+    advantage=("agents", "advantage"),
+    value_target=("agents", "value_target"),
+)
+ALIVE = ("agents", "alive")
+
+
+def prepare_batch(batch: TensorDictBase, reward_scale: float) -> TensorDictBase:
+    """Per-agent done flags (a CAV that crashed or left is terminal for its slot while the
+    episode goes on) and the scaled reward the losses train on. Only the training batch gets
+    them: the env itself keeps done at the root."""
+    nxt = batch.get("next")
+    alive_next = nxt.get(ALIVE).unsqueeze(-1)
+    for key in ("done", "terminated"):
+        root = nxt.get(key).unsqueeze(-2).expand(alive_next.shape)
+        nxt.set(("agents", key), root | ~alive_next)
+    nxt.set(("agents", "reward"), nxt.get(("agents", "reward")) * reward_scale)
+    return batch
+
+
+class Algorithm:
+    """Owns the loss and the optimisers; ``update`` is shared by every algorithm."""
+
+    name = "base"
+
+    def __init__(self, cfg, actor: nn.Module, critic: nn.Module):
+        from torchrl.objectives.value import MultiAgentGAE
+
+        self.cfg = cfg
+        self.actor, self.critic = actor, critic
+        self.loss_module = self.make_loss()
+        self.loss_module.set_keys(**LOSS_KEYS)
+        self.loss_module.loss_mask_key = ALIVE  # dead or padded slots never reach a loss
+        self.gae = MultiAgentGAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic,
+                                 average_gae=False)
+        self.gae.set_keys(**{k: v for k, v in LOSS_KEYS.items()
+                             if k in ("value", "reward", "done", "terminated", "advantage",
+                                      "value_target")})
+        self.optimizers = self.make_optimizers()
+
+    # -- what an algorithm defines ------------------------------------------------------------
+    def make_loss(self):
+        raise NotImplementedError
+
+    def make_optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        c = self.cfg
+        return {
+            "actor": torch.optim.RMSprop(self.actor.parameters(), lr=c.lr, eps=c.rms_eps,
+                                         alpha=c.rms_alpha),
+            "critic": torch.optim.RMSprop(self.critic.parameters(), lr=c.critic_lr,
+                                          eps=c.rms_eps, alpha=c.rms_alpha),
+        }
+
+    def optimise(self, mb: TensorDictBase, loss: torch.Tensor) -> None:
+        for opt in self.optimizers.values():
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), self.cfg.max_grad_norm)
+        nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.max_grad_norm)
+        for opt in self.optimizers.values():
+            opt.step()
+
+    # -- shared -------------------------------------------------------------------------------
+    def update(self, batch: TensorDictBase, kl_weight: float = 0.0) -> dict[str, float]:
+        batch = prepare_batch(batch, self.cfg.reward_scale)
+        with torch.no_grad():
+            self.gae(batch)
+        flat = batch.reshape(-1)
+        old_logp = flat.get(ACTOR_KEYS["log_prob"])
+        logs: dict[str, list[float]] = {}
+        for _ in range(self.cfg.epochs):
+            perm = torch.randperm(flat.shape[0])
+            for idx in perm.chunk(self.cfg.minibatches):
+                mb = flat[idx]
+                out = self.loss_module(mb)
+                loss = out["loss_objective"] + out["loss_critic"]
+                if "loss_entropy" in out.keys():
+                    loss = loss + out["loss_entropy"]
+                kl = kl_to_teacher(self.actor, mb) if kl_weight > 0 else None
+                if kl is not None:
+                    loss = loss + kl_weight * kl
+                self.optimise(mb, loss)
+                for k in ("loss_objective", "loss_critic", "loss_entropy", "entropy"):
+                    if k in out.keys():
+                        logs.setdefault(k, []).append(float(out[k].detach()))
+                if kl is not None:
+                    logs.setdefault("loss_kl_teacher", []).append(float(kl.detach()))
+        logs_out = {k: sum(v) / len(v) for k, v in logs.items()}
+        logs_out.update(self.diagnostics(flat, old_logp))
+        return logs_out
+
+    @torch.no_grad()
+    def diagnostics(self, flat: TensorDictBase, old_logp: torch.Tensor) -> dict[str, float]:
+        """CleanRL's names, over alive slots only: approx_kl, clipfrac, explained_variance."""
+        alive = flat.get(ALIVE)
+        if not alive.any():
+            return {}
+        dist = self.actor.get_dist(flat)
+        new_logp = dist.log_prob(flat.get(ACTOR_KEYS["action"]))
+        logratio = (new_logp - old_logp)[alive]
+        ratio = logratio.exp()
+        value = self.critic(flat.clone(False)).get(ACTOR_KEYS["value"]).squeeze(-1)[alive]
+        target = flat.get(("agents", "value_target")).squeeze(-1)[alive]
+        var = target.var() if target.numel() > 1 else torch.tensor(0.0)
+        ev = float("nan") if var == 0 else float(1 - (target - value).var() / var)
+        return {
+            "approx_kl": float(((ratio - 1) - logratio).mean()),
+            "clipfrac": float(((ratio - 1).abs() > self.cfg.clip_epsilon).float().mean()),
+            "explained_variance": ev,
+        }
+
+    # -- checkpoints --------------------------------------------------------------------------
+    def state_dict(self) -> dict:
+        return {"actor": self.actor.state_dict(), "critic": self.critic.state_dict(),
+                "optimizers": {k: o.state_dict() for k, o in self.optimizers.items()}}
+
+    def load_state_dict(self, state: dict) -> None:
+        self.actor.load_state_dict(state["actor"])
+        self.critic.load_state_dict(state["critic"])
+        for k, o in self.optimizers.items():
+            o.load_state_dict(state["optimizers"][k])
+
+
+class MAA2C(Algorithm):
+    name = "maa2c"
+
+    def make_loss(self):
+        from torchrl.objectives import A2CLoss
+
+        return A2CLoss(self.actor, self.critic, entropy_coeff=self.cfg.entropy_coeff,
+                       critic_coeff=self.cfg.critic_coeff, loss_critic_type="l2")
+
+
+class MAPPO(Algorithm):
+    name = "mappo"
+
+    def make_loss(self):
+        from torchrl.objectives.multiagent import MAPPOLoss
+
+        return MAPPOLoss(self.actor, self.critic, clip_epsilon=self.cfg.clip_epsilon,
+                         entropy_coeff=self.cfg.entropy_coeff, critic_coeff=self.cfg.critic_coeff,
+                         loss_critic_type="l2",
+                         normalize_advantage=bool(self.cfg.normalize_advantage))
+
+
+class MAACKTR(MAA2C):
+    """A2C's objective stepped by K-FAC (ACKTR): a sampled-Fisher backward feeds the Kronecker
+    factors, then the natural-gradient step with its KL trust region."""
+
+    name = "maacktr"
+
+    def make_optimizers(self):
+        from .kfac import KFACOptimizer
+
+        k = self.cfg.kfac
+        kw = dict(lr=k.lr, momentum=k.momentum, stat_decay=k.stat_decay, damping=k.damping,
+                  kl_clip=k.kl_clip, Ts=k.Ts, Tf=k.Tf)
+        return {"actor": KFACOptimizer(self.actor, **kw),
+                "critic": KFACOptimizer(self.critic, **kw)}
+
+    def optimise(self, mb: TensorDictBase, loss: torch.Tensor) -> None:
+        actor_opt, critic_opt = self.optimizers["actor"], self.optimizers["critic"]
+        alive = mb.get(ALIVE)
+        if actor_opt.stats_due:
+            # Sampled Fisher: actions drawn from the current policy; values plus unit noise.
+            td = mb.clone(False)
+            dist = self.actor.get_dist(td)
+            sampled = dist.sample()
+            logp = dist.log_prob(sampled)
+            n = alive.sum().clamp_min(1)
+            pg_fisher = -(torch.where(alive, logp, torch.zeros_like(logp))).sum() / n
+            value = self.critic(td).get(ACTOR_KEYS["value"]).squeeze(-1)
+            noisy = value.detach() + torch.randn_like(value)
+            vf_fisher = ((torch.where(alive, value - noisy, torch.zeros_like(value))) ** 2).sum() / n
+            for opt in (actor_opt, critic_opt):
+                opt.zero_grad(set_to_none=True)
+            with actor_opt.record_stats(mask=alive), critic_opt.record_stats(mask=alive):
+                (pg_fisher + vf_fisher).backward()
+        for opt in (actor_opt, critic_opt):
+            opt.zero_grad(set_to_none=True)
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.actor.parameters(), self.cfg.max_grad_norm)
+        nn.utils.clip_grad_norm_(self.critic.parameters(), self.cfg.max_grad_norm)
+        actor_opt.step()
+        critic_opt.step()
+
+
+ALGORITHMS = {"maa2c": MAA2C, "mappo": MAPPO, "maacktr": MAACKTR, "ldpd": MAA2C}

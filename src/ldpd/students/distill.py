@@ -1,0 +1,56 @@
+"""Policy distillation (paper eq. actor_loss): L = J(theta) + lambda * E_s KL(pi_T || pi_theta).
+
+The teacher writes ``("agents", "teacher_probs")`` (masked by the action mask, renormalised,
+with an epsilon floor on the available actions) and ``("agents", "teacher_valid")``; the KL is
+averaged over slots that are alive and have a valid teacher answer. lambda decays linearly from
+``lambda0`` to zero over the teaching phase, after which the students learn alone.
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+
+
+TEACHER_PROBS = ("agents", "teacher_probs")
+TEACHER_VALID = ("agents", "teacher_valid")
+TEACHER_ACTION = ("agents", "teacher_action")
+
+
+def kl_divergence(teacher_probs: torch.Tensor, student_logp: torch.Tensor) -> torch.Tensor:
+    """KL(p_T || p_S) per row; zero-probability teacher actions contribute nothing (not NaN)."""
+    pos = teacher_probs > 0
+    safe_t = torch.where(pos, teacher_probs, torch.ones_like(teacher_probs))
+    # where() instead of multiplying by a mask: masked student log-probs may be -inf or huge
+    terms = torch.where(pos, teacher_probs * (safe_t.log() - student_logp),
+                        torch.zeros_like(teacher_probs))
+    return terms.sum(-1)
+
+
+def kl_to_teacher(actor, td: TensorDictBase) -> torch.Tensor | None:
+    """Mean KL(teacher || student) over alive slots with a valid teacher answer, or None."""
+    if TEACHER_PROBS not in td.keys(True):
+        return None
+    valid = td.get(TEACHER_VALID) & td.get(("agents", "alive"))
+    if not valid.any():
+        return None
+    dist = actor.get_dist(td.clone(False))
+    logp = torch.log_softmax(dist.logits, dim=-1)
+    kl = kl_divergence(td.get(TEACHER_PROBS), logp)
+    return kl[valid].mean()
+
+
+def teacher_distribution(action: torch.Tensor, mask: torch.Tensor, epsilon: float) -> torch.Tensor:
+    """One-hot on the teacher's action, smoothed by ``epsilon`` over the other available actions
+    and renormalised; exactly zero on masked actions (so the KL stays finite)."""
+    n = mask.shape[-1]
+    onehot = torch.nn.functional.one_hot(action.clamp_min(0), n).to(torch.float32)
+    probs = torch.where(mask, onehot + epsilon, torch.zeros_like(onehot))
+    return probs / probs.sum(-1, keepdim=True).clamp_min(1e-12)
+
+
+def kl_weight(episode: int, lambda0: float, teaching_episodes: int) -> float:
+    """Linear decay from lambda0 at episode 0 to zero at the end of the teaching phase."""
+    if teaching_episodes <= 0 or episode >= teaching_episodes:
+        return 0.0
+    return float(lambda0) * (1.0 - episode / teaching_episodes)

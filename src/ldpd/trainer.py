@@ -1,0 +1,341 @@
+"""The one training loop every algorithm shares (collect -> advantage once -> epochs).
+
+    for batch in Collector(env, policy):          # num_envs x steps_per_batch frames
+        kl_weight = lambda(episode)                 # the teacher's share, 0 after teaching
+        logs = algorithm.update(batch, kl_weight)   # TorchRL loss + lambda * KL(teacher||student)
+        every eval_every episodes: evaluate, metrics.csv row, checkpoints last/best
+
+A run directory holds ``.hydra/``, ``metrics.csv``, ``eval.json``, ``checkpoints/`` and
+``mcap/``. ``resume=PATH`` continues a run from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import random
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ldpd.config import env_overrides
+
+log = logging.getLogger("ldpd")
+
+
+def seed_everything(seed: int, threads: int = 1) -> None:
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+    torch.set_num_threads(int(threads))
+
+
+def build_env(cfg, num_envs: int, seed: int, teacher_cfg=None):
+    from ldpd.envs import make_env
+
+    over = env_overrides(cfg)
+    env = make_env(num_envs=num_envs, seed=seed, parallel=bool(cfg.env.parallel),
+                   backend=cfg.env.backend, **over)
+    if teacher_cfg is not None:
+        from ldpd.teacher.transform import attach_teacher
+
+        env = attach_teacher(env, teacher_cfg)
+    return env
+
+
+def build_students(cfg, env):
+    from ldpd.students.algorithms import ALGORITHMS
+    from ldpd.students.networks import make_actor, make_critic
+
+    obs_shape = tuple(env.observation_spec["agents", "observation"].shape[-2:])
+    state_shape = tuple(env.observation_spec["state"].shape[-2:])
+    hidden = [int(h) for h in cfg.algo.hidden]
+    actor = make_actor(obs_shape, 5, hidden)
+    critic = make_critic(state_shape, obs_shape, hidden)
+    return ALGORITHMS[cfg.algo.name](cfg.algo, actor, critic)
+
+
+def resolve_checkpoint(path: str | Path) -> Path:
+    p = Path(path).expanduser()
+    if p.is_dir():
+        p = p / "checkpoints" / "last.pt"
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint {str(path)!r} not found (give a .pt file or a run "
+                                "directory with checkpoints/last.pt)")
+    return p
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    p = resolve_checkpoint(path)
+    try:
+        state = torch.load(p, map_location="cpu", weights_only=False)
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same error to a user
+        raise ValueError(f"checkpoint {str(p)!r} cannot be read: {type(e).__name__}: {e}") from None
+    for key in ("algo", "config", "episode"):
+        if not isinstance(state, dict) or key not in state:
+            raise ValueError(f"checkpoint {str(p)!r} is not an ldpd checkpoint (no {key!r})")
+    return state
+
+
+class Progress:
+    """A tqdm bar on a terminal; plain log lines otherwise."""
+
+    def __init__(self, total: int, mode: str, initial: int = 0):
+        self.mode = ("bar" if sys.stderr.isatty() else "log") if mode == "auto" else mode
+        self.bar = None
+        if self.mode == "bar":
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="ep", dynamic_ncols=True)
+
+    def update(self, episode: int, postfix: dict) -> None:
+        if self.bar is not None:
+            self.bar.n = episode
+            self.bar.set_postfix(postfix, refresh=True)
+
+    def line(self, text: str) -> None:
+        if self.mode == "log":
+            log.info(text)
+        elif self.bar is not None:
+            self.bar.write(text)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+class Trainer:
+    def __init__(self, cfg, run_dir: Path):
+        self.cfg = cfg
+        self.run_dir = Path(run_dir)
+        (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
+        seed_everything(int(cfg.seed), int(cfg.threads))
+        self.teacher_cfg = cfg.teacher if cfg.teacher.kind != "none" else None
+        self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), self.teacher_cfg)
+        self.algo = build_students(cfg, self.env)
+        self.eval_env = build_env(cfg, 1, int(cfg.seed) + 1)
+        self.episode = 0
+        self.frames = 0
+        self.wall_offset = 0.0
+        self.best_reward = -math.inf
+        self.recent: list[dict] = []
+        self.recorded = 0  # evaluation episodes written to MCAP so far (their file numbers)
+        if cfg.resume:
+            self._resume(cfg.resume)
+        from ldpd.loggers import CSVLogger, Loggers, WandbLogger
+
+        sinks = [CSVLogger(self.run_dir / "metrics.csv")]
+        if cfg.logger.kind == "wandb":
+            from omegaconf import OmegaConf
+
+            sinks.append(WandbLogger(self.run_dir, cfg.logger.project,
+                                     OmegaConf.to_container(cfg, resolve=True),
+                                     name=self.run_dir.name, mode=cfg.logger.wandb_mode))
+        self.loggers = Loggers(sinks)
+        self.recorder = self._make_recorder()
+
+    # ------------------------------------------------------------------ pieces
+    def _config_dict(self) -> dict:
+        from omegaconf import OmegaConf
+
+        return OmegaConf.to_container(self.cfg, resolve=True)
+
+    def _make_recorder(self):
+        if not self.cfg.record.enabled:
+            return None
+        from ldpd.record import RunRecorder
+
+        rec = RunRecorder(self.run_dir, episodes_per_file=int(self.cfg.record.episodes_per_file))
+        rec.start_run(self._config_dict(), self.eval_env.env.spec_road.to_dict())
+        return rec
+
+    def _resume(self, path: str) -> None:
+        state = load_checkpoint(path)
+        if state["config"]["algo"]["name"] != self.cfg.algo.name:
+            raise ValueError(f"resume={path!r} is a {state['config']['algo']['name']} run, "
+                             f"not {self.cfg.algo.name}")
+        self.algo.load_state_dict(state["algo"])
+        self.episode, self.frames = int(state["episode"]), int(state["frames"])
+        self.wall_offset = float(state.get("wall_s", 0.0))
+        self.best_reward = float(state.get("best_reward", -math.inf))
+        self.recorded = int(state.get("recorded", 0))
+        torch.set_rng_state(state["torch_rng"])
+        np.random.set_state(state["numpy_rng"])
+        # The env draws new episodes from a stream keyed on where the run stopped.
+        self.env.set_seed(int(self.cfg.seed) + 7919 * self.episode)
+        src = resolve_checkpoint(path).parent.parent / "metrics.csv"
+        dst = self.run_dir / "metrics.csv"
+        if src.exists() and src.resolve() != dst.resolve():
+            lines = src.read_text().splitlines()
+            keep = [lines[0]] + [l for l in lines[1:] if int(float(l.split(",")[0])) <= self.episode]
+            dst.write_text("\n".join(keep) + "\n")
+        log.info("resumed from %s at episode %d", path, self.episode)
+
+    def save(self, name: str) -> None:
+        state = {
+            "algo": self.algo.state_dict(),
+            "config": self._config_dict(),
+            "episode": self.episode,
+            "frames": self.frames,
+            "wall_s": self.wall_s(),
+            "best_reward": self.best_reward,
+            "recorded": self.recorded,
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": np.random.get_state(),
+        }
+        tmp = self.run_dir / "checkpoints" / f".{name}.pt.tmp"
+        torch.save(state, tmp)
+        tmp.replace(self.run_dir / "checkpoints" / f"{name}.pt")  # atomic: never a torn file
+
+    def wall_s(self) -> float:
+        return self.wall_offset + time.perf_counter() - self._t0
+
+    def kl_weight(self) -> float:
+        from ldpd.students.distill import kl_weight
+
+        if self.teacher_cfg is None:
+            return 0.0
+        return kl_weight(self.episode, self.teacher_cfg.lambda0, int(self.teacher_cfg.episodes))
+
+    def evaluate(self, seeds, phase: str) -> tuple[dict, list[dict]]:
+        from ldpd.evaluation import run_episodes, student_act, summarise
+
+        eps = run_episodes(self.eval_env, student_act(self.algo.actor,
+                                                      bool(self.cfg.eval.deterministic)),
+                           seeds, recorder=self.recorder, phase=phase,
+                           episode_offset=self.recorded, meta={"train_episode": self.episode})
+        self.recorded += len(seeds)
+        return summarise(eps), eps
+
+    # ------------------------------------------------------------------ the loop
+    def _policy(self):
+        if self.teacher_cfg is None:
+            return self.algo.actor
+        from ldpd.teacher.transform import TeacherExecutor
+
+        return TeacherExecutor(self.algo.actor, self.teacher_cfg, lambda: self.kl_weight() > 0)
+
+    def train(self) -> dict:
+        from torchrl.collectors import Collector
+
+        cfg = self.cfg
+        total = int(cfg.train.episodes)
+        n_envs = int(cfg.env.num_envs)
+        self._t0 = time.perf_counter()
+        progress = Progress(total, cfg.train.progress, initial=self.episode)
+        collector = Collector(self.env, self._policy(),
+                              frames_per_batch=n_envs * int(cfg.train.steps_per_batch),
+                              total_frames=-1, auto_register_policy_transforms=False)
+        next_eval = (self.episode // cfg.train.eval_every + 1) * cfg.train.eval_every
+        deadline = (self._t0 + 60 * cfg.train.max_minutes) if cfg.train.max_minutes else None
+        last_logs: dict = {}
+        sps_t, sps_frames = time.perf_counter(), self.frames
+        try:
+            if self.episode == 0:
+                self._eval_point(last_logs, 0.0, progress)
+            for batch in collector:
+                if self.episode >= total:
+                    break
+                done = batch.get(("next", "done")).squeeze(-1)
+                finished = batch.get(("next", "episode"))[done]
+                self.episode += int(done.sum())
+                self.frames += batch.numel()
+                self.recent += [{"reward": float(r), "success": float(s)} for r, s in
+                                zip(finished.get("reward").reshape(-1),
+                                    finished.get("success").reshape(-1))]
+                self.recent = self.recent[-50:]
+                w = self.kl_weight()
+                last_logs = self.algo.update(batch, kl_weight=w)
+                last_logs["kl_weight"] = w
+                collector.update_policy_weights_()
+                now = time.perf_counter()
+                sps = (self.frames - sps_frames) / max(now - sps_t, 1e-9)
+                progress.update(min(self.episode, total), {"SPS": f"{sps:.0f}"})
+                if self.episode >= next_eval or self.episode >= total:
+                    self._eval_point(last_logs, sps, progress)
+                    next_eval = (self.episode // cfg.train.eval_every + 1) * cfg.train.eval_every
+                    sps_t, sps_frames = time.perf_counter(), self.frames
+                if self.episode >= total or (deadline and time.perf_counter() > deadline):
+                    break
+        finally:
+            collector.shutdown()
+            progress.close()
+        if self.episode < total:  # stopped by max_minutes: resumable, no final evaluation
+            self.save("last")
+            self.close()
+            return {"stopped_at": self.episode}
+        result = self.final_eval()
+        self.close()
+        return result
+
+    def _eval_point(self, logs: dict, sps: float, progress: Progress) -> None:
+        cfg = self.cfg
+        k = int(cfg.train.eval_episodes)
+        base = int(cfg.eval.interval_seed_offset)
+        summary, _ = self.evaluate([base + i for i in range(k)], phase="eval")
+        row = {
+            "episode": self.episode, "frames": self.frames,
+            "eval_reward": summary["reward"], "eval_reward_std": summary["reward_std"],
+            "collision_rate": summary["collision_rate"], "success_rate": summary["success_rate"],
+            "avg_speed": summary["avg_speed"], "avg_pet": summary["avg_pet"],
+            "wall_s": self.wall_s(), "sps": sps,
+            "train_reward": float(np.mean([r["reward"] for r in self.recent])) if self.recent else None,
+            "train_success": float(np.mean([r["success"] for r in self.recent])) if self.recent else None,
+            **logs,
+        }
+        if self.teacher_cfg is not None:
+            row.update(self._teacher_stats())
+        self.loggers.log(row)
+        progress.line(f"episode {self.episode}: eval reward {summary['reward']:.2f}, success "
+                      f"{summary['success_rate']:.2f}, collisions {summary['collision_rate']:.2f}"
+                      f", speed {summary['avg_speed']:.2f} m/s, SPS {sps:.0f}")
+        progress.update(self.episode, {"eval": f"{summary['reward']:.1f}", "SPS": f"{sps:.0f}"})
+        self.save("last")
+        if summary["reward"] > self.best_reward:
+            self.best_reward = summary["reward"]
+            self.save("best")
+
+    def _teacher_stats(self) -> dict:
+        from ldpd.teacher.transform import collect_stats
+
+        return collect_stats(self.env)
+
+    def final_eval(self) -> dict:
+        cfg = self.cfg
+        summary, episodes = self.evaluate(list(cfg.eval.seeds), phase="final")
+        result = {"algo": cfg.algo.name, "scenario": int(cfg.env.scenario),
+                  "density": str(cfg.env.density), "seed": int(cfg.seed), **summary}
+        write_json(self.run_dir / "eval.json", result)
+        write_json(self.run_dir / "eval_episodes.json", episodes)
+        return result
+
+    def close(self) -> None:
+        if self.recorder is not None:
+            self.recorder.close()
+        self.loggers.close()
+        for env in (self.env, self.eval_env):
+            try:
+                env.close()
+            except Exception:  # noqa: BLE001 - closing is best effort at shutdown
+                pass
+
+
+def write_json(path: Path, obj) -> None:
+    def clean(o):
+        if isinstance(o, float) and math.isnan(o):
+            return None
+        if isinstance(o, dict):
+            return {k: clean(v) for k, v in o.items()}
+        if isinstance(o, (list, tuple)):
+            return [clean(v) for v in o]
+        if isinstance(o, (np.floating, np.integer, np.bool_)):
+            return clean(o.item())
+        return o
+
+    tmp = Path(str(path) + ".tmp")
+    tmp.write_text(json.dumps(clean(obj), indent=2))
+    tmp.replace(path)

@@ -3,22 +3,24 @@
 defaults:
   - ldpd_schema
   - algo: maa2c
-  - scenario: "1"
-  - density: easy
   - teacher: none
   - logger: csv
   - experiment: paper
   - _self_
 
+# scenario and density are plain values, not config groups: Hydra cannot pick a group option
+# from an integer override (scenario=1), and ldpd checks both with the allowed values.
+scenario: 1
+density: easy
 seed: 0
 threads: 1
 
 hydra:
   run:
-    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${algo.name}_s${env.scenario}_${env.density}_seed${seed}
+    dir: outputs/${now:%Y-%m-%d}/${now:%H-%M-%S}_${algo.name}_s${scenario}_${density}_seed${seed}
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
-    subdir: ${hydra.job.num}_${algo.name}_s${env.scenario}_${env.density}_seed${seed}
+    subdir: ${hydra.job.num}_${algo.name}_s${scenario}_${density}_seed${seed}
   job:
     env_set:
       OMP_NUM_THREADS: "1"

@@ -77,14 +77,15 @@ def bench_env(args) -> None:
 
 def main(argv=None) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    # Import the modules that add sections.
+    import importlib
+
+    # Under `python -m` this file is __main__; sections register in the importable module.
+    registry = importlib.import_module("ldpd.bench")
     for mod in ("ldpd.students.bench",):
-        try:
-            __import__(mod)
-        except ImportError:
-            pass
+        importlib.import_module(mod)
+    SECTIONS = registry.SECTIONS  # noqa: N806
     p = argparse.ArgumentParser(prog="ldpd.bench")
-    p.add_argument("--section", default=",".join(SECTIONS) or "env",
+    p.add_argument("--section", default=",".join(SECTIONS),
                    help=f"comma-separated, of: {', '.join(SECTIONS)}")
     p.add_argument("--steps", type=int, default=1500, help="decision steps per measurement")
     args = p.parse_args(argv)

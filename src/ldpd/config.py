@@ -60,8 +60,6 @@ class AlgoConfig:
 
 @dataclass
 class EnvConfig:
-    scenario: int = 1
-    density: str = "easy"
     backend: str = "highway"
     num_envs: int = 1
     parallel: bool = True
@@ -129,6 +127,8 @@ class Config:
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
+    scenario: int = 1
+    density: str = "easy"
     seed: int = 0
     threads: int = 1
     device: str = "cpu"
@@ -196,15 +196,12 @@ def check(cfg: Any) -> None:
         raise ExperimentConfigError("eval.seeds=[]: at least one evaluation seed is needed")
     if cfg.env.backend != "highway":
         raise ExperimentConfigError(f"env.backend={cfg.env.backend!r}: allowed values are highway")
-    # The environment's own keys and values.
-    from omegaconf import OmegaConf
-
+    # The environment's own keys and values (scenario, density and env.overrides).
     validate_config(env_overrides(cfg))
-    del OmegaConf
 
 
 def env_overrides(cfg: Any) -> dict:
     from omegaconf import OmegaConf
 
     over = OmegaConf.to_container(cfg.env.overrides, resolve=True) if cfg.env.overrides else {}
-    return {"scenario": int(cfg.env.scenario), "density": str(cfg.env.density), **over}
+    return {"scenario": cfg.scenario, "density": cfg.density, **over}

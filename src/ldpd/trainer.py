@@ -307,8 +307,8 @@ class Trainer:
     def final_eval(self) -> dict:
         cfg = self.cfg
         summary, episodes = self.evaluate(list(cfg.eval.seeds), phase="final")
-        result = {"algo": cfg.algo.name, "scenario": int(cfg.env.scenario),
-                  "density": str(cfg.env.density), "seed": int(cfg.seed), **summary}
+        result = {"algo": cfg.algo.name, "scenario": int(cfg.scenario),
+                  "density": str(cfg.density), "seed": int(cfg.seed), **summary}
         write_json(self.run_dir / "eval.json", result)
         write_json(self.run_dir / "eval_episodes.json", episodes)
         return result

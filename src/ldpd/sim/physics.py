@@ -419,60 +419,67 @@ class SimState:
 
 
 @functools.lru_cache(maxsize=64)
-def _not_self(N: int, K: int) -> np.ndarray:
-    return ~np.eye(N, K, dtype=bool)
+def _block_cols(B: int, N: int, Mo: int) -> np.ndarray:
+    """[B, N + Mo]: the object columns a vehicle of block b can see (its block's vehicles, then
+    the shared obstacles)."""
+    return np.concatenate([np.arange(B * N).reshape(B, N),
+                           np.broadcast_to(np.arange(B * N, B * N + Mo), (B, Mo))], axis=1)
 
 
 class _Ctx:
-    __slots__ = ("BN", "ox", "ov", "oc", "os", "ovx", "ovy", "x0e", "free", "gap0", "front",
-                 "rear")
+    __slots__ = ("B", "N", "BN", "K", "ox", "ov", "oc", "os", "ovx", "ovy", "x0e", "free",
+                 "gap0", "S", "on")
 
     def __init__(self, st: SimState):
         lt, hp = st.lanes, st.hv
         B, N, Mo = st.nb, st.n_per, st.obj_x.shape[0]
-        BN = B * N
-        self.BN = BN
-        L = lt.n
+        self.B, self.N, self.BN, self.K = B, N, B * N, N + Mo
         self.ox = np.concatenate([st.x, st.obj_x])
         oh = np.concatenate([st.heading, st.obj_heading])
         self.ov = np.concatenate([st.speed, np.zeros(Mo)])
         self.oc, self.os = np.cos(oh), np.sin(oh)
         self.ovx, self.ovy = self.ov * self.oc, self.ov * self.os
-        # Road.neighbour_vehicles(vehicle e, lane L) for every e and L, over the vehicles of e's
-        # block then the objects, on_lane(margin=1) in L's local coordinates. front: s_e <= s_o,
-        # smallest s_o, a later object wins ties; rear: s_o < s_e, largest s_o, first wins ties.
-        S, LAT = lt.local(np.concatenate([st.x, st.obj_x]), np.concatenate([st.y, st.obj_y]))
+        # Every object on every lane: local coordinates and on_lane(margin=1).
+        S, LAT = lt.local(self.ox, np.concatenate([st.y, st.obj_y]))
         on = ((np.abs(LAT) <= lt.width[:, None] / 2 + NEIGHBOUR_MARGIN)
               & (-LANE_VEHICLE_LENGTH <= S) & (S < lt.length[:, None] + LANE_VEHICLE_LENGTH))
-        on[:, :BN] &= st.present
-        K = N + Mo
-        if B == 1:
-            so = S[:, None, :]
-            onk = on[:, None, :]
-        else:
-            so = np.concatenate([S[:, :BN].reshape(L, B, N),
-                                 np.broadcast_to(S[:, None, BN:], (L, B, Mo))], axis=2)
-            onk = np.concatenate([on[:, :BN].reshape(L, B, N),
-                                  np.broadcast_to(on[:, None, BN:], (L, B, Mo))], axis=2)
-        se = so[:, :, :N, None]  # [L, B, N, 1]
-        so4 = so[:, :, None, :]  # [L, B, 1, K]
-        cand = onk[:, :, None, :] & _not_self(N, K)
-        fr = cand & (se <= so4)
-        val = np.where(fr, so4, np.inf)[..., ::-1]
-        fk = K - 1 - np.argmin(val, axis=3)
-        fk = np.where(fr.any(axis=3), fk, -1)
-        rr = cand & (so4 < se)
-        rk = np.argmax(np.where(rr, so4, -np.inf), axis=3)
-        rk = np.where(rr.any(axis=3), rk, -1)
-        base = (np.arange(B) * N)[None, :, None]
-        self.front = np.where(fk < 0, -1, np.where(fk < N, fk + base, BN + fk - N)).reshape(L, BN)
-        self.rear = np.where(rk < 0, -1, np.where(rk < N, rk + base, BN + rk - N)).reshape(L, BN)
+        on[:, :self.BN] &= st.present
+        self.S, self.on = S, on
         # IDM terms of each vehicle as an ego (its own lane's speed limit and coordinates).
         A = hp.COMFORT_ACC_MAX
         v0 = np.clip(st.target_speed, 0, lt.speed_limit[st.lane])
         self.free = A * (1 - np.power(np.maximum(st.speed, 0) / np.abs(not_zero(v0)), hp.DELTA))
         self.gap0 = hp.DISTANCE_WANTED + st.speed * hp.TIME_WANTED
         self.x0e = lt.x0[st.lane]
+
+    def neigh(self, e: np.ndarray, lanes: np.ndarray, rear: bool = True):
+        """``Road.neighbour_vehicles(vehicle e, lane)`` for Q (e, lane) pairs, over the vehicles
+        of e's block then the objects, those on_lane(margin=1) of the lane. front: s_e <= s_o,
+        the smallest s_o, a later object wins ties; rear: s_o < s_e, the largest s_o, the first
+        wins ties. Global object indices, -1 for None."""
+        Q = e.shape[0]
+        if self.B == 1:
+            cols = None
+            Sq, onq = self.S[lanes], self.on[lanes]
+            notself = np.arange(self.K)[None, :] != e[:, None]
+        else:
+            cols = _block_cols(self.B, self.N, self.K - self.N)[e // self.N]
+            Sq, onq = self.S[lanes[:, None], cols], self.on[lanes[:, None], cols]
+            notself = cols != e[:, None]
+        se = self.S[lanes, e][:, None]
+        cand = onq & notself
+        fr = cand & (se <= Sq)
+        fk = self.K - 1 - np.argmin(np.where(fr, Sq, np.inf)[:, ::-1], axis=1)
+        if cols is not None:
+            fk = cols[np.arange(Q), fk]
+        front = np.where(fr.any(axis=1), fk, -1)
+        if not rear:
+            return front, None
+        rr = cand & (Sq < se)
+        rk = np.argmax(np.where(rr, Sq, -np.inf), axis=1)
+        if cols is not None:
+            rk = cols[np.arange(Q), rk]
+        return front, np.where(rr.any(axis=1), rk, -1)
 
 
 def _two_sqrt_ab(hp: HVParams) -> float:
@@ -631,11 +638,10 @@ def _act_inplace(st: SimState) -> None:
         e = np.flatnonzero(fire)
         F = e.shape[0]
         lane_e = st.lane[e]
-        op, of = ctx.front[lane_e, e], ctx.rear[lane_e, e]
         cl, cr = lt.side_left[lane_e], lt.side_right[lane_e]
         cli, cri = np.where(cl >= 0, cl, 0), np.where(cr >= 0, cr, 0)
-        npl, nfl = ctx.front[cli, e], ctx.rear[cli, e]
-        npr, nfr = ctx.front[cri, e], ctx.rear[cri, e]
+        fr_, re_ = ctx.neigh(np.concatenate([e, e, e]), np.concatenate([lane_e, cli, cri]))
+        (op, npl, npr), (of, nfl, nfr) = fr_.reshape(3, F), re_.reshape(3, F)
         egos = np.concatenate([e, of, of, nfl, nfl, e, nfr, nfr, e])
         fronts = np.concatenate([op, e, op, npl, e, npl, npr, e, npr])
         acc = _idm(st, ctx, egos, fronts).reshape(9, F)
@@ -679,8 +685,9 @@ def _act_inplace(st: SimState) -> None:
     h = np.flatnonzero(hv_act)
     if h.size:
         lh, th = st.lane[h], st.target_lane[h]
-        acc = _idm(st, ctx, np.concatenate([h, h]),
-                   np.concatenate([ctx.front[lh, h], ctx.front[th, h]])).reshape(2, -1)
+        hh = np.concatenate([h, h])
+        front, _ = ctx.neigh(hh, np.concatenate([lh, th]), rear=False)
+        acc = _idm(st, ctx, hh, front).reshape(2, -1)
         acc = np.where(lh != th, np.minimum(acc[0], acc[1]), acc[0])
         st.acceleration[h] = np.clip(acc, -hp.ACC_MAX, hp.ACC_MAX)
 
@@ -825,6 +832,47 @@ def _collisions(st: SimState, dt: float) -> None:
             st.crashed[i] = True
             if j < BN:
                 st.crashed[j] = True
+
+
+# ---------------------------------------------------------------------------------------------
+# Inspection helpers (the same code paths as a frame, on the state as it is)
+
+
+def neighbours(state: SimState, rows, lanes) -> tuple[np.ndarray, np.ndarray]:
+    """``Road.neighbour_vehicles(vehicle, lane)`` for each (row, lane) pair: (front, rear) as
+    indices into the vehicles then the obstacles (``>= state.n`` is an obstacle), -1 = None."""
+    ctx = _Ctx(state)
+    rows, lanes = np.broadcast_arrays(np.atleast_1d(np.asarray(rows, dtype=np.int64)),
+                                      np.atleast_1d(np.asarray(lanes, dtype=np.int64)))
+    return ctx.neigh(rows.copy(), lanes.copy())
+
+
+def idm_acceleration(state: SimState, ego, front) -> np.ndarray:
+    """``IDMVehicle.acceleration(ego_vehicle=ego, front_vehicle=front)`` (HV parameters, ego's
+    lane speed limit, not clipped to ACC_MAX); -1 = None, indices >= n are obstacles."""
+    ctx = _Ctx(state)
+    ego, front = np.broadcast_arrays(np.atleast_1d(np.asarray(ego, dtype=np.int64)),
+                                     np.atleast_1d(np.asarray(front, dtype=np.int64)))
+    return _idm(state, ctx, ego, front)
+
+
+def mobil(state: SimState, rows, lanes) -> np.ndarray:
+    """``IDMVehicle.mobil(lane)`` for each (row, lane) pair: would MOBIL accept the change?
+    (The timer, reachability and the moving check of ``change_lane_policy`` are not applied.)"""
+    st = state
+    hp = st.hv
+    ctx = _Ctx(st)
+    e, c = np.broadcast_arrays(np.atleast_1d(np.asarray(rows, dtype=np.int64)),
+                               np.atleast_1d(np.asarray(lanes, dtype=np.int64)))
+    F = e.shape[0]
+    fr_, re_ = ctx.neigh(np.concatenate([e, e]), np.concatenate([st.lane[e], c]))
+    (op, np_), (of, nf) = fr_.reshape(2, F), re_.reshape(2, F)
+    acc = _idm(st, ctx, np.concatenate([e, of, of, nf, nf, e]),
+               np.concatenate([op, e, op, np_, e, np_])).reshape(6, F)
+    self_a, of_a, of_pred_a, nf_a, nf_pred_a, self_pred_a = acc
+    ok = ~(nf_pred_a < -hp.LANE_CHANGE_MAX_BRAKING_IMPOSED)
+    jerk = self_pred_a - self_a + hp.POLITENESS * (nf_pred_a - nf_a + of_pred_a - of_a)
+    return ok & ~(jerk < hp.LANE_CHANGE_MIN_ACC_GAIN)
 
 
 # ---------------------------------------------------------------------------------------------

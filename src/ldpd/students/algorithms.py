@@ -88,6 +88,13 @@ class Algorithm:
         batch = prepare_batch(batch, self.cfg.reward_scale)
         with torch.no_grad():
             self.gae(batch)
+            if self.cfg.normalize_advantage:  # over alive slots only: padding must not shift it
+                adv = batch.get(LOSS_KEYS["advantage"])
+                alive = batch.get(ALIVE).unsqueeze(-1)
+                vals = adv[alive]
+                if vals.numel() > 1:
+                    adv = torch.where(alive, (adv - vals.mean()) / (vals.std() + 1e-8), 0.0)
+                    batch.set(LOSS_KEYS["advantage"], adv)
         flat = batch.reshape(-1)
         old_logp = flat.get(ACTOR_KEYS["log_prob"])
         logs: dict[str, list[float]] = {}
@@ -163,7 +170,7 @@ class MAPPO(Algorithm):
         return MAPPOLoss(self.actor, self.critic, clip_epsilon=self.cfg.clip_epsilon,
                          entropy_coeff=self.cfg.entropy_coeff, critic_coeff=self.cfg.critic_coeff,
                          loss_critic_type="l2",
-                         normalize_advantage=bool(self.cfg.normalize_advantage))
+                         normalize_advantage=False)  # done in update(), over alive slots
 
 
 class MAACKTR(MAA2C):

@@ -69,7 +69,7 @@ DEFAULTS: dict[str, Any] = {
     "concurrency": 16,
     "enhancer": {},  # EnhancerConfig fields
     "expert": {},  # ExpertConfig fields (model ldpd_expert/...)
-    "safety": {},  # extra SafetyChecker keyword arguments
+    "safety": {},  # extra SafetyChecker keyword arguments (default seed 0)
 }
 
 
@@ -147,7 +147,8 @@ class Teacher:
         if c["safety_check"]:
             from ldpd.teacher.safety_checker import SafetyChecker
 
-            self.checker = SafetyChecker(n_step=int(c["n_step"]), **(c["safety"] or {}))
+            kw = {"seed": 0, **(c["safety"] or {})}  # seeded priority noise: reproducible runs
+            self.checker = SafetyChecker(n_step=int(c["n_step"]), **kw)
         self.epsilon = float(c["epsilon"])
         self.counters: dict[str, float] = {"decisions": 0, "cav_decisions": 0, "fallbacks": 0, "corrections": 0,
                                            "tool_calls": 0, "turns": 0, "decide_s": 0.0, "planner_s": 0.0,

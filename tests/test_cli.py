@@ -1,0 +1,143 @@
+"""The platform as a user runs it: python -m ldpd.run / ldpd.evaluate through Hydra."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REQUIRED_COLUMNS = ["episode", "frames", "eval_reward", "collision_rate", "success_rate",
+                    "avg_speed", "avg_pet", "wall_s"]
+EVAL_KEYS = {"algo", "scenario", "density", "seed", "episodes", "reward", "reward_std",
+             "collision_rate", "success_rate", "avg_speed", "avg_pet"}
+
+
+def cli(module: str, *args: str, cwd: Path, env_extra: dict | None = None, timeout: int = 300):
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled",
+           "LITELLM_LOCAL_MODEL_COST_MAP": "True", **(env_extra or {})}
+    env.pop("HYDRA_FULL_ERROR", None)
+    return subprocess.run([sys.executable, "-m", module, *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+def train(tmp: Path, name: str, *args: str) -> Path:
+    run_dir = tmp / name
+    r = cli("ldpd.run", "experiment=smoke", f"hydra.run.dir={run_dir}", *args, cwd=tmp)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return run_dir
+
+
+def rows(run_dir: Path) -> list[dict]:
+    with (run_dir / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("runs")
+    return tmp, {algo: train(tmp, algo, f"algo={algo}") for algo in ("maa2c", "mappo", "maacktr")}
+
+
+@pytest.mark.parametrize("algo", ["maa2c", "mappo", "maacktr"])
+def test_smoke_run_writes_the_run_directory(runs, algo):
+    _, dirs = runs
+    d = dirs[algo]
+    assert (d / ".hydra" / "config.yaml").exists() and (d / ".hydra" / "overrides.yaml").exists()
+    table = rows(d)
+    assert set(REQUIRED_COLUMNS) <= set(table[0])
+    assert [int(r["episode"]) for r in table] == [0, 3, 6]  # eval_every=3 of 6 episodes
+    assert int(table[-1]["frames"]) > 0 and float(table[-1]["wall_s"]) > 0
+    result = json.loads((d / "eval.json").read_text())
+    assert EVAL_KEYS <= set(result)
+    assert result["algo"] == algo and result["episodes"] == 2  # smoke: 2 final seeds
+    assert 0 <= result["success_rate"] <= 1 and 0 <= result["collision_rate"] <= 1
+    assert result["success_rate"] + result["collision_rate"] == pytest.approx(1.0)
+    assert (d / "checkpoints" / "last.pt").exists() and (d / "checkpoints" / "best.pt").exists()
+    assert len(list((d / "mcap").glob("*.mcap"))) >= 3 * 1 + 2  # eval points + final seeds
+
+
+def test_same_seed_same_eval_json(runs):
+    tmp, dirs = runs
+    again = train(tmp, "maa2c_again", "algo=maa2c")
+    assert (again / "eval.json").read_text() == (dirs["maa2c"] / "eval.json").read_text()
+    other = train(tmp, "maa2c_seed1", "algo=maa2c", "seed=1")
+    assert (other / "eval.json").read_text() != (dirs["maa2c"] / "eval.json").read_text()
+
+
+def test_resume_continues_metrics(tmp_path):
+    first = train(tmp_path, "first", "train.episodes=3")
+    assert [int(r["episode"]) for r in rows(first)] == [0, 3]
+    second = train(tmp_path, "second", "train.episodes=6", f"resume={first}")
+    table = rows(second)
+    assert [int(r["episode"]) for r in table] == [0, 3, 6]
+    assert table[0] == rows(first)[0]  # copied, not recomputed
+    assert float(table[-1]["wall_s"]) > float(table[1]["wall_s"])
+    assert json.loads((second / "eval.json").read_text())["episodes"] == 2
+
+
+def test_resume_bad_path_is_one_clear_line(tmp_path):
+    r = cli("ldpd.run", "experiment=smoke", f"resume={tmp_path}/nope",
+            f"hydra.run.dir={tmp_path}/x", cwd=tmp_path)
+    assert r.returncode == 2 and "nope" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
+def test_sweep_two_seeds(tmp_path, launcher):
+    sweep = tmp_path / "sweep"
+    r = cli("ldpd.run", "-m", "seed=0,1", "experiment=smoke", "train.episodes=3",
+            "eval.seeds=[0]", f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep}",
+            *(["hydra.launcher.n_jobs=2"] if launcher == "joblib" else
+              ["hydra.launcher.timeout_min=5"]), cwd=tmp_path, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    results = sorted(sweep.glob("*/eval.json"))
+    assert len(results) == 2
+    seeds = sorted(json.loads(p.read_text())["seed"] for p in results)
+    assert seeds == [0, 1]
+
+
+@pytest.mark.parametrize("override, words, rc", [
+    ("algo=foo", ["algo/foo", "maa2c", "mappo", "maacktr"], 1),
+    ("density=extreme", ["density='extreme'", "easy, medium, hard"], 2),
+    ("scenario=3", ["scenario=3", "1, 2"], 2),
+    ("algo.lr=-1", ["algo.lr=-1", "> 0"], 2),
+    ("teacher.kind=oracle", ["teacher.kind='oracle'", "expert"], 2),
+    ("+env.overrides.lane_widht=3", ["lane_widht", "lane_width"], 2),
+])
+def test_bad_overrides_fail_before_work(tmp_path, override, words, rc):
+    r = cli("ldpd.run", override, "experiment=smoke", f"hydra.run.dir={tmp_path}/bad",
+            cwd=tmp_path)
+    assert r.returncode == rc
+    for w in words:
+        assert w in r.stderr
+    assert "Traceback" not in r.stderr
+    assert not (tmp_path / "bad" / "metrics.csv").exists()
+
+
+def test_evaluate_checkpoint_on_another_density(runs):
+    tmp, dirs = runs
+    out = tmp / "cross"
+    r = cli("ldpd.evaluate", f"checkpoint={dirs['maa2c']}", "density=medium",
+            "eval.seeds=[0,20,40]", f"hydra.run.dir={out}", cwd=tmp)
+    assert r.returncode == 0, r.stderr[-3000:]
+    result = json.loads((out / "eval.json").read_text())
+    assert result["density"] == "medium" and result["trained_on"]["density"] == "easy"
+    assert result["episodes"] == 3 and result["algo"] == "maa2c"
+    bad = cli("ldpd.evaluate", f"checkpoint={tmp}/missing.pt", f"hydra.run.dir={out}2", cwd=tmp)
+    assert bad.returncode == 2 and "missing.pt" in bad.stderr and "Traceback" not in bad.stderr
+    (tmp / "junk.pt").write_text("not a checkpoint")
+    junk = cli("ldpd.evaluate", f"checkpoint={tmp}/junk.pt", f"hydra.run.dir={out}3", cwd=tmp)
+    assert junk.returncode == 2 and "junk.pt" in junk.stderr and "Traceback" not in junk.stderr
+
+
+def test_wandb_offline_logger(tmp_path):
+    run_dir = tmp_path / "wb"
+    r = cli("ldpd.run", "experiment=smoke", "train.episodes=3", "logger=wandb",
+            f"hydra.run.dir={run_dir}", cwd=tmp_path, env_extra={"WANDB_MODE": "offline"})
+    assert r.returncode == 0, r.stderr[-3000:]
+    runs_ = list((run_dir / "wandb").glob("offline-run-*"))
+    assert len(runs_) == 1 and list(runs_[0].glob("*.wandb"))

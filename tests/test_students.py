@@ -1,0 +1,135 @@
+"""Students: the loss ignores masked slots, distillation numbers, the one update per algorithm."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+from ldpd.config import AlgoConfig
+from ldpd.envs import make_env
+from ldpd.students.algorithms import ALGORITHMS, prepare_batch
+from ldpd.students.distill import (kl_divergence, kl_to_teacher, kl_weight,
+                                   teacher_distribution)
+from ldpd.students.networks import make_actor, make_critic
+
+
+def algo_cfg(name: str, **kw):
+    cfg = OmegaConf.structured(AlgoConfig(name=name))
+    for k, v in kw.items():
+        OmegaConf.update(cfg, k, v)
+    return cfg
+
+
+def build(name: str, state_shape=(12, 8), **kw):
+    torch.manual_seed(0)
+    actor = make_actor((5, 7), 5, [32, 32])
+    critic = make_critic(state_shape, (5, 7), [32, 32])
+    return ALGORITHMS[name](algo_cfg(name, **kw), actor, critic)
+
+
+@pytest.fixture(scope="module")
+def batch():
+    # scenario 1 medium: 6 slots, 4-6 CAVs, so some slots are padding, others die mid-run
+    env = make_env(1, "medium", seed=3)
+    actor = make_actor((5, 7), 5, [32, 32])
+    torch.manual_seed(1)
+    with torch.no_grad():
+        td = env.rollout(100, actor, break_when_any_done=False)
+    assert (~td["agents", "alive"]).any()
+    return td
+
+
+def loss_of(algo, td):
+    out = algo.loss_module(td)
+    return float(out["loss_objective"] + out["loss_critic"] + out["loss_entropy"])
+
+
+@pytest.mark.parametrize("name", ["maa2c", "mappo"])
+def test_loss_ignores_dead_slots(name, batch):
+    algo = build(name)
+    td = prepare_batch(batch.clone(), 0.05)
+    with torch.no_grad():
+        algo.gae(td)
+    before = loss_of(algo, td)
+    dead = ~td["agents", "alive"]
+    poked = td.clone()
+    obs = poked["agents", "observation"]
+    obs[dead] = torch.randn_like(obs[dead]) * 100
+    poked["agents", "action"][dead] = 4 - poked["agents", "action"][dead]
+    poked["agents", "advantage"][dead] = 1e6
+    poked["agents", "value_target"][dead] = -1e6
+    poked["agents", "action_log_prob"][dead] = -30.0
+    assert loss_of(algo, poked) == pytest.approx(before, rel=1e-6, abs=1e-6)
+    # and an alive slot's data does matter
+    alive = td["agents", "alive"]
+    poked2 = td.clone()
+    poked2["agents", "advantage"][alive] += 1.0
+    assert loss_of(algo, poked2) != pytest.approx(before, rel=1e-6)
+
+
+def test_per_agent_terminal_when_a_cav_dies(batch):
+    td = prepare_batch(batch.clone(), 0.05)
+    died = td["agents", "alive"] & ~td["next", "agents", "alive"]
+    assert td["next", "agents", "terminated"].squeeze(-1)[died].all()
+    raw = batch["next", "agents", "reward"]
+    assert torch.allclose(td["next", "agents", "reward"], raw * 0.05)
+
+
+@pytest.mark.parametrize("name", ["maa2c", "mappo", "maacktr"])
+def test_update_changes_policy_and_reports_diagnostics(name, batch):
+    algo = build(name)
+    before = [p.detach().clone() for p in algo.actor.parameters()]
+    logs = algo.update(batch.clone())
+    after = list(algo.actor.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(before, after))
+    for key in ("loss_objective", "loss_critic", "entropy", "approx_kl", "clipfrac",
+                "explained_variance"):
+        assert key in logs and math.isfinite(logs[key]) or key == "explained_variance"
+    assert 0 < logs["entropy"] <= math.log(5) + 1e-6
+
+
+def test_kl_value_and_gradient_on_known_distributions():
+    p_t = torch.tensor([[0.7, 0.2, 0.1, 0.0, 0.0]])
+    logits = torch.zeros(1, 5, requires_grad=True)  # uniform student
+    logp = torch.log_softmax(logits, -1)
+    kl = kl_divergence(p_t, logp)
+    expect = sum(p * math.log(p / 0.2) for p in (0.7, 0.2, 0.1))
+    assert float(kl) == pytest.approx(expect, rel=1e-6)
+    kl.sum().backward()
+    # d KL / d logits = softmax(logits) - p_T
+    assert torch.allclose(logits.grad, torch.full((1, 5), 0.2) - p_t, atol=1e-6)
+    # a masked student action (-inf logit) where the teacher has zero mass stays finite
+    logp_masked = torch.log_softmax(torch.tensor([[0.0, 0.0, 0.0, -float("inf"), 0.0]]), -1)
+    assert math.isfinite(float(kl_divergence(p_t, logp_masked)))
+
+
+def test_teacher_distribution_masks_and_floors():
+    mask = torch.tensor([[True, True, False, True, True]])
+    p = teacher_distribution(torch.tensor([3]), mask, epsilon=0.01)
+    assert p[0, 2] == 0 and float(p.sum()) == pytest.approx(1.0)
+    assert float(p[0, 3]) == pytest.approx(1.01 / 1.04)
+    assert float(p[0, 0]) == pytest.approx(0.01 / 1.04)
+
+
+def test_kl_to_teacher_only_valid_alive_slots():
+    actor = make_actor((5, 7), 5, [16])
+    td = make_env(1, "easy", seed=0).reset()
+    n = td["agents", "alive"].shape[0]
+    mask = td["agents", "action_mask"]
+    td["agents", "teacher_probs"] = teacher_distribution(torch.full((n,), 1), mask, 0.01)
+    td["agents", "teacher_valid"] = torch.zeros(n, dtype=torch.bool)
+    assert kl_to_teacher(actor, td) is None
+    td["agents", "teacher_valid"][0] = True
+    kl = kl_to_teacher(actor, td)
+    logp = torch.log_softmax(actor.get_dist(td).logits, -1)[0]
+    assert float(kl) == pytest.approx(float(kl_divergence(td["agents", "teacher_probs"][0], logp)))
+
+
+def test_lambda_schedule_linear_to_zero():
+    assert kl_weight(0, 10.0, 2000) == 10.0
+    assert kl_weight(1000, 10.0, 2000) == pytest.approx(5.0)
+    assert kl_weight(1999, 10.0, 2000) == pytest.approx(0.005)
+    assert kl_weight(2000, 10.0, 2000) == 0.0 and kl_weight(5000, 10.0, 2000) == 0.0

@@ -76,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, default=20, help="episodes per cell (seeds start..start+n-1)")
     ap.add_argument("--seed-start", type=int, default=0)
+    ap.add_argument("--eval-seeds", action="store_true",
+                    help="the lineage's fixed evaluation seeds 0, 20, ..., 580 (30 episodes; overrides --seeds)")
     ap.add_argument("--scenarios", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--densities", nargs="+", default=["easy", "medium"])
     ap.add_argument("--no-safety", action="store_true", help="planner only (no Safety Checker)")
@@ -105,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
                 teacher = Teacher({"model": "ldpd_expert/v1", "safety_check": not args.no_safety,
                                    "use_tools": use_tools})
             cell = []
-            for s in range(args.seed_start, args.seed_start + args.seeds):
+            seeds = range(0, 600, 20) if args.eval_seeds else range(args.seed_start, args.seed_start + args.seeds)
+            for s in seeds:
                 r = run_episode(env, s, teacher, direct=args.direct, checker=checker)
                 r.update(scenario=sc, density=dens)
                 cell.append(r)

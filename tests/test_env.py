@@ -306,7 +306,8 @@ def test_bad_action_is_a_clear_error():
 
 
 # ---------------------------------------------------------------- rendering
-def test_render_rgb_array_headless():
+def test_render_rgb_array_headless(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")  # the usual headless setting
     env = gym.make("ldpd/merge-v0", config={"scenario": 2}, render_mode="rgb_array")
     env.reset(seed=0)
     frame = env.render()

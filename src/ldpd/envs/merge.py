@@ -365,6 +365,13 @@ class MergeEnv(AbstractEnv):
     def render(self):
         if self.render_mode != "rgb_array":
             raise ValueError(f"render_mode={self.render_mode!r}: only 'rgb_array' is supported")
+        if self.viewer is None:
+            from highway_env.envs.common.graphics import EnvViewer
+
+            self.viewer = EnvViewer(self)
+            # highway-env stops drawing under SDL_VIDEODRIVER=dummy, the usual headless setting;
+            # offscreen surfaces draw fine there.
+            self.viewer.enabled = True
         return super().render()
 
 

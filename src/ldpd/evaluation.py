@@ -30,7 +30,9 @@ def student_act(actor, deterministic: bool = True) -> Act:
 
 
 def make_frame(scene, td: TensorDict, reward: torch.Tensor) -> dict:
-    """One MCAP frame (ldpd.record's format) for the decision taken in ``scene``."""
+    """One MCAP frame (ldpd.record's format): the agents' observation, mask and action at a
+    decision step, the reward it earned, and the vehicles as that step left them (``scene``, so
+    a crash shows in the episode's last frame)."""
     agents = td.get("agents")
     rows = scene.agent_vehicle
     vehicle_id = np.where(rows >= 0, scene.vid[np.clip(rows, 0, None)] if scene.n else -1, -1)
@@ -72,11 +74,10 @@ def run_episodes(env, act: Act, seeds, recorder=None, phase: str = "eval",
                                  "density": env.density, "n_cav": base.n_cav,
                                  "n_hv": base.n_hv, **(meta or {})})
         while True:
-            scene = base.scene() if recording else None
             td = act(td, env)
             td = env.step(td)
             if recording:
-                recorder.log_step(make_frame(scene, td, td.get(("next", "agents", "reward"))))
+                recorder.log_step(make_frame(base.scene(), td, td.get(("next", "agents", "reward"))))
             if bool(td.get(("next", "done"))):
                 break
             td = step_mdp(td)

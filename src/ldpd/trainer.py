@@ -34,12 +34,14 @@ def seed_everything(seed: int, threads: int = 1) -> None:
     torch.set_num_threads(int(threads))
 
 
-def build_env(cfg, num_envs: int, seed: int, teacher_cfg=None):
+def build_env(cfg, num_envs: int, seed: int, teacher_cfg=None, record: dict | None = None):
     from ldpd.envs import make_env
 
     over = env_overrides(cfg)
-    env = make_env(num_envs=num_envs, seed=seed, parallel=bool(cfg.env.parallel),
-                   backend=cfg.env.backend, **over)
+    # The teacher reads every env's full scene: keep the envs in this process then.
+    parallel = bool(cfg.env.parallel) and teacher_cfg is None and not cfg.safety_check
+    env = make_env(num_envs=num_envs, seed=seed, parallel=parallel, backend=cfg.env.backend,
+                   record=record, **over)
     if teacher_cfg is not None:
         from ldpd.teacher.transform import attach_teacher
 
@@ -115,7 +117,15 @@ class Trainer:
         (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
         seed_everything(int(cfg.seed), int(cfg.threads))
         self.teacher_cfg = cfg.teacher if cfg.teacher.kind != "none" else None
-        self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), self.teacher_cfg)
+        record = None
+        if cfg.record.enabled and int(cfg.record.train_every) > 0:
+            from omegaconf import OmegaConf
+
+            record = {"run_dir": str(self.run_dir), "train_every": int(cfg.record.train_every),
+                      "config": OmegaConf.to_container(cfg, resolve=True),
+                      "episodes_per_file": int(cfg.record.episodes_per_file)}
+        self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), self.teacher_cfg,
+                             record=record)
         self.algo = build_students(cfg, self.env)
         self.eval_env = build_env(cfg, 1, int(cfg.seed) + 1)
         self.episode = 0
@@ -213,11 +223,20 @@ class Trainer:
 
     # ------------------------------------------------------------------ the loop
     def _policy(self):
-        if self.teacher_cfg is None:
+        if self.teacher_cfg is None and not self.cfg.safety_check:
             return self.algo.actor
         from ldpd.teacher.transform import TeacherExecutor
 
-        return TeacherExecutor(self.algo.actor, self.teacher_cfg, lambda: self.kl_weight() > 0)
+        return TeacherExecutor(self.algo.actor, self.cfg.teacher, self.env,
+                               safety_check=bool(self.cfg.safety_check),
+                               n_step=int(self.cfg.teacher.n_step))
+
+    def _set_teaching(self) -> None:
+        from ldpd.teacher.transform import teacher_transform
+
+        t = teacher_transform(self.env)
+        if t is not None:
+            t.active = self.kl_weight() > 0  # off after the teaching phase: no more LLM calls
 
     def train(self) -> dict:
         from torchrl.collectors import Collector
@@ -250,6 +269,7 @@ class Trainer:
                 self.recent = self.recent[-50:]
                 w = self.kl_weight()
                 last_logs = self.algo.update(batch, kl_weight=w)
+                self._set_teaching()
                 last_logs["kl_weight"] = w
                 collector.update_policy_weights_()
                 now = time.perf_counter()

@@ -126,9 +126,12 @@ class MergeTorchEnv(EnvBase):
 
 def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: int | None = None,
              parallel: bool = True, device: str = "cpu", render_mode: str | None = None,
-             **config_overrides):
+             record: dict | None = None, **config_overrides):
     """The TorchRL env the students train on: one ``MergeTorchEnv``, or ``num_envs`` of them in a
-    ``ParallelEnv`` (worker processes) or ``SerialEnv`` (``parallel=False``)."""
+    ``ParallelEnv`` (worker processes) or ``SerialEnv`` (``parallel=False``).
+
+    ``record={"run_dir", "train_every", "config"}`` records every ``train_every``-th episode of
+    each env to MCAP from inside the env (``ldpd.record.transform``)."""
     backend = config_overrides.pop("backend", "highway")
     if backend != "highway":
         raise C.ConfigError(f"backend={backend!r}: allowed values are highway")
@@ -137,17 +140,29 @@ def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: 
     config = {"scenario": scenario, "density": density, **config_overrides}
     C.validate_config(config)  # fail here, in the caller's process, not inside a worker
 
+    def creator(worker: int):
+        def create():
+            env = MergeTorchEnv(config, device=device, render_mode=render_mode)
+            if record and record.get("train_every"):
+                from torchrl.envs import TransformedEnv
+
+                from ldpd.record.transform import RecordTransform
+
+                env = TransformedEnv(env, RecordTransform(
+                    record["run_dir"], worker, record["train_every"], record.get("config", {}),
+                    record.get("episodes_per_file", 1)))
+            return env
+
+        return create
+
     if num_envs == 1:
-        env = MergeTorchEnv(config, device=device, render_mode=render_mode)
+        env = creator(0)()
     else:
         from torchrl.envs import ParallelEnv, SerialEnv
 
-        def create():
-            return MergeTorchEnv(config, device=device, render_mode=render_mode)
-
         cls = ParallelEnv if parallel else SerialEnv
         kwargs = {"mp_start_method": "fork"} if parallel else {}
-        env = cls(num_envs, create, **kwargs)
+        env = cls(num_envs, [creator(i) for i in range(num_envs)], **kwargs)
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -274,8 +274,13 @@ class SafetyChecker:
                                and margin < self.margin_threshold)
 
     # ------------------------------------------------------------------ check
-    def check(self, scene, actions, record: bool = True) -> SafetyResult:
-        """Check (and correct) the joint action ``actions`` [A] for ``scene``."""
+    def check(self, scene, actions, record: bool = True,
+              state: SimState | None = None) -> SafetyResult:
+        """Check (and correct) the joint action ``actions`` [A] for ``scene``.
+
+        ``state``: the physics state to roll out instead of ``SimState.from_scene(scene)``, e.g.
+        ``SimState.from_env(env)``, which also carries highway-env's pending collision impacts
+        (a Scene does not; it matters only right after a collision)."""
         t0 = time.perf_counter()
         proposed = np.asarray(actions, dtype=np.int64).reshape(-1).copy()
         A = scene.agent_vehicle.shape[0]
@@ -283,7 +288,9 @@ class SafetyChecker:
             raise ValueError(f"actions: expected {A} (one per agent slot), got {proposed.shape[0]}")
         if ((proposed < 0) | (proposed >= N_ACTIONS)).any():
             raise ValueError(f"actions={proposed.tolist()}: each must be in 0..{N_ACTIONS - 1}")
-        st = SimState.from_scene(scene)
+        st = SimState.from_scene(scene) if state is None else state
+        if st.nb != 1 or st.n != scene.n:
+            raise ValueError("state: expected a single SimState with the scene's rows")
         lt = st.lanes
         corr = corridors(lt)
         pri = priority(scene, self.priority_cfg, self.rng)

@@ -1,0 +1,182 @@
+"""The teacher as a TorchRL transform, and the policy side of teaching.
+
+``TeacherTransform`` sits on the env: on every reset and step where teaching is on it asks the
+teacher about the new state and writes
+
+    ("agents", "teacher_action")     int64 [A]   (-1 where no advice)
+    ("agents", "teacher_probs")      float [A, 5] (masked, renormalised, epsilon floor)
+    ("agents", "teacher_valid")      bool  [A]
+    ("agents", "teacher_corrected")  bool  [A]   (the Safety Checker changed the LLM's choice)
+
+so the next policy call (and the batch the students learn from) carries it. When teaching is
+off it writes the neutral values without calling anything: no LLM request after the teaching
+phase.
+
+``TeacherExecutor`` wraps the student actor for the collector. While teaching, with
+``teacher.execute=teacher`` (the default: the paper's teacher demonstrations fill the buffer)
+the teacher's action is the one executed and stored, its log-probability re-evaluated under the
+student; with ``execute=student`` the student acts and the teacher's distribution only enters
+the KL term. With ``safety_check=true`` the students' own actions go through the Safety Checker
+too (the paper lets students use the teacher's tools while exploring).
+
+The teacher needs the full scene, so it runs where the envs are: in-process (one env, or a
+``SerialEnv`` of several, which ``attach_teacher`` makes instead of a ``ParallelEnv``).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Categorical, Unbounded
+from torchrl.envs import Transform, TransformedEnv
+
+N_ACTIONS = 5
+KEYS = {
+    "action": ("agents", "teacher_action"),
+    "probs": ("agents", "teacher_probs"),
+    "valid": ("agents", "teacher_valid"),
+    "corrected": ("agents", "teacher_corrected"),
+}
+
+
+def _sub_envs(env) -> list:
+    """The MergeTorchEnvs under env, in batch order."""
+    base = env
+    while isinstance(base, TransformedEnv):
+        base = base.base_env
+    if hasattr(base, "scene"):
+        return [base]
+    envs = getattr(base, "_envs", None)
+    if envs is None:
+        raise TypeError(f"the teacher needs in-process envs, got {type(base).__name__}")
+    return [e for e in envs]
+
+
+class TeacherTransform(Transform):
+    def __init__(self, teacher, n_agents: int):
+        super().__init__(in_keys=[], out_keys=list(KEYS.values()))
+        self.teacher = teacher
+        self.n_agents = n_agents
+        self.active = True
+        self.last_reasoning: list[list[str]] = []
+
+    def _scenes(self) -> list:
+        return [e.scene() for e in _sub_envs(self.parent)]
+
+    def _advise(self, td: TensorDictBase) -> TensorDictBase:
+        batch = td.batch_size
+        A = self.n_agents
+        action = torch.full((*batch, A), -1, dtype=torch.int64)
+        probs = torch.zeros((*batch, A, N_ACTIONS), dtype=torch.float32)
+        valid = torch.zeros((*batch, A), dtype=torch.bool)
+        corrected = torch.zeros((*batch, A), dtype=torch.bool)
+        self.last_reasoning = []
+        if self.active:
+            flat = (action.view(-1, A), probs.view(-1, A, N_ACTIONS), valid.view(-1, A),
+                    corrected.view(-1, A))
+            for i, scene in enumerate(self._scenes()):
+                d = self.teacher.decide(scene)
+                flat[0][i] = torch.as_tensor(d.action, dtype=torch.int64)
+                flat[1][i] = torch.as_tensor(d.probs, dtype=torch.float32)
+                flat[2][i] = torch.as_tensor(d.valid, dtype=torch.bool)
+                flat[3][i] = torch.as_tensor(d.corrected, dtype=torch.bool)
+                self.last_reasoning.append(list(d.reasoning))
+        td.set(KEYS["action"], action)
+        td.set(KEYS["probs"], probs)
+        td.set(KEYS["valid"], valid)
+        td.set(KEYS["corrected"], corrected)
+        return td
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._advise(tensordict_reset)
+
+    def _step(self, tensordict, next_tensordict):
+        return self._advise(next_tensordict)
+
+    def transform_observation_spec(self, observation_spec):
+        agents = observation_spec["agents"]
+        A = self.n_agents
+        agents[KEYS["action"][1]] = Unbounded(shape=(*agents.shape[:-1], A), dtype=torch.int64)
+        agents[KEYS["probs"][1]] = Unbounded(shape=(*agents.shape[:-1], A, N_ACTIONS),
+                                             dtype=torch.float32)
+        for k in ("valid", "corrected"):
+            agents[KEYS[k][1]] = Categorical(n=2, shape=(*agents.shape[:-1], A), dtype=torch.bool)
+        return observation_spec
+
+
+def make_teacher(teacher_cfg):
+    from omegaconf import DictConfig, OmegaConf
+
+    from .teacher import Teacher
+
+    cfg = OmegaConf.to_container(teacher_cfg, resolve=True) if isinstance(
+        teacher_cfg, DictConfig) else dict(teacher_cfg)
+    return Teacher(cfg)
+
+
+def attach_teacher(env, teacher_cfg) -> TransformedEnv:
+    """Wrap ``env`` (a MergeTorchEnv or a SerialEnv of them) with the teacher transform."""
+    from torchrl.envs import ParallelEnv, SerialEnv
+
+    if isinstance(env, ParallelEnv):
+        # The teacher needs each env's full scene: keep the envs in this process.
+        n = env.num_workers
+        create = env.create_env_fn[0] if isinstance(env.create_env_fn, list) else env.create_env_fn
+        env.close()
+        env = SerialEnv(n, create)
+    n_agents = env.observation_spec["agents", "alive"].shape[-1]
+    return TransformedEnv(env, TeacherTransform(make_teacher(teacher_cfg), n_agents))
+
+
+def teacher_transform(env) -> TeacherTransform | None:
+    if isinstance(env, TransformedEnv) and isinstance(env.transform, TeacherTransform):
+        return env.transform
+    return None
+
+
+def collect_stats(env) -> dict:
+    t = teacher_transform(env)
+    return t.teacher.stats_dict() if t is not None else {}
+
+
+class TeacherExecutor(TensorDictModuleBase):
+    """The collector's policy while a teacher exists (see the module docstring)."""
+
+    def __init__(self, actor, teacher_cfg, env, safety_check: bool = False, n_step: int = 5):
+        super().__init__()
+        self.actor = actor
+        self.execute = teacher_cfg.execute
+        self.transform = teacher_transform(env)
+        self.env = env
+        self.checker = None
+        if safety_check:
+            from .safety_checker import SafetyChecker
+
+            self.checker = SafetyChecker(n_step=n_step)
+        self.in_keys = list(actor.in_keys)
+        self.out_keys = list(actor.out_keys)
+
+    def forward(self, td: TensorDictBase) -> TensorDictBase:
+        td = self.actor(td)
+        teaching = self.transform is not None and self.transform.active
+        replace = None
+        if teaching and self.execute == "teacher" and KEYS["valid"] in td.keys(True):
+            valid = td.get(KEYS["valid"]) & td.get(("agents", "alive"))
+            replace = torch.where(valid, td.get(KEYS["action"]), td.get(("agents", "action")))
+        elif self.checker is not None:
+            replace = self._shield(td)
+        if replace is not None:
+            td.set(("agents", "action"), replace)
+            with torch.no_grad():
+                td.set(("agents", "action_log_prob"),
+                       self.actor.get_dist(td.clone(False)).log_prob(replace))
+        return td
+
+    def _shield(self, td: TensorDictBase) -> torch.Tensor:
+        actions = td.get(("agents", "action"))
+        flat = actions.reshape(-1, actions.shape[-1]).clone()
+        for i, sub in enumerate(_sub_envs(self.env)):
+            res = self.checker.check(sub.scene(), flat[i].numpy())
+            flat[i] = torch.as_tensor(res.actions, dtype=torch.int64)
+        return flat.reshape(actions.shape)

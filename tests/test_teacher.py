@@ -140,6 +140,11 @@ def test_conflict_check_on_constructed_scene_both_models():
     assert main[5]["ttcp_ego"] == pytest.approx(3.5) and main[5]["dttcp"] == pytest.approx(3.5)
     assert main[0]["first"] == "ego"
     json.dumps(acc), json.dumps(const)
+    # the same through the enhancer's config
+    rec = Enhancer(EnhancerConfig(ttcp_model="constant")).enhance(sc)[0]
+    assert {c.vehicle_id: c.level for c in rec.conflicts} == {1: "safe", 2: "careful"}
+    with pytest.raises(ValueError):
+        EnhancerConfig(ttcp_model="magic")
 
 
 def test_enhancer_classification():

@@ -98,3 +98,38 @@ def main(argv=None) -> None:
 
 if __name__ == "__main__":
     main()
+
+
+@section("record")
+def bench_record(args) -> None:
+    """Cost of MCAP recording inside the env: off, the default (every 100th training episode)
+    and every episode, on the same seeded rollouts."""
+    import shutil
+    import tempfile
+
+    import torch
+
+    from ldpd.envs import make_env
+
+    def run(every: int) -> float:
+        tmp = tempfile.mkdtemp()
+        try:
+            rec = {"run_dir": tmp, "train_every": every, "config": {}} if every else None
+            env = make_env(2, "hard", seed=0, record=rec)
+            torch.manual_seed(0)
+            env.rollout(3, break_when_any_done=False)
+            torch.manual_seed(0)
+            t0 = time.perf_counter()
+            env.rollout(args.steps, break_when_any_done=False)
+            dt = time.perf_counter() - t0
+            env.close()
+            return args.steps / dt
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+
+    off, default, every = run(0), run(100), run(1)
+    print("== record: scenario 2, hard, TorchRL env, random actions ==")
+    print(f"{'recording':<40}{'steps/s':>10}{'slowdown':>10}")
+    print(f"{'off':<40}{off:>10.1f}{0:>9.1f}%")
+    print(f"{'every 100th episode (default)':<40}{default:>10.1f}{100 * (1 - default / off):>9.1f}%")
+    print(f"{'every episode':<40}{every:>10.1f}{100 * (1 - every / off):>9.1f}%")

@@ -1,8 +1,10 @@
 """Recording training episodes from inside the env (a TorchRL transform).
 
 Each env worker records its own episodes (every ``train_every``-th) to
-``run_dir/mcap/train<worker>_<episode>.mcap``: the collector never has to ship vehicle poses
-back to the trainer, and an episode that is not recorded costs one integer increment.
+``run_dir/mcap/train<worker>_<id>.mcap``: the collector never has to ship vehicle poses back to
+the trainer, and an episode that is not recorded costs one integer increment. Training episode
+k of worker w has id (w + 1) * 1 000 000 + k, so ids never clash with the evaluation episodes
+(0, 1, 2, ... in the order they were played).
 """
 
 from __future__ import annotations
@@ -32,7 +34,7 @@ class RecordTransform(Transform):
             from .recorder import RunRecorder
 
             self.recorder = RunRecorder(self.run_dir, episodes_per_file=self.episodes_per_file,
-                                        train_every=self.train_every, prefix=f"train{self.worker}")
+                                        prefix=f"train{self.worker}")
             self.recorder.start_run(self.config, self._base().env.spec_road.to_dict())
         return self.recorder
 
@@ -40,8 +42,11 @@ class RecordTransform(Transform):
         self.episode += 1
         base = self._base()
         rec = self._ensure()
-        self.recording = rec.start_episode(self.episode, {
-            "phase": "train", "worker": self.worker, "scenario": base.scenario,
+        if self.episode % self.train_every:
+            self.recording = False
+            return tensordict_reset
+        self.recording = rec.start_episode((self.worker + 1) * 1_000_000 + self.episode, {
+            "phase": "train", "worker": self.worker, "train_episode": self.episode, "scenario": base.scenario,
             "density": base.density, "n_cav": base.env.n_cav, "n_hv": base.env.n_hv})
         return tensordict_reset
 

@@ -1,0 +1,46 @@
+"""Recording real env rollouts: what is read back equals what the env produced."""
+
+import numpy as np
+import torch
+
+from ldpd.envs import make_env
+from ldpd.evaluation import run_episodes
+from ldpd.record import RunRecorder, list_episodes, load_episode
+
+
+def test_recorded_episode_equals_env_states(tmp_path):
+    env = make_env(2, "hard", seed=0)
+    seen = []
+    base = env.env
+
+    def act(td, _env):
+        td.set(("agents", "action"), torch.ones_like(td.get(("agents", "alive")), dtype=torch.int64))
+        return td
+
+    orig_scene = base.scene
+
+    def spy():
+        s = orig_scene()
+        seen.append(s)
+        return s
+
+    base.scene = spy
+    rec = RunRecorder(tmp_path)
+    rec.start_run({"scenario": 2}, base.spec_road.to_dict())
+    [metrics] = run_episodes(env, act, [7], recorder=rec)
+    rec.close()
+    [info] = list_episodes(tmp_path)
+    assert info.steps == metrics["steps"] == len(seen)
+    assert info.outcome == ("success" if metrics["success"] else "collision")
+    ep = load_episode(tmp_path, info.episode)
+    assert ep["road"]["length"] == 520.0 and len(ep["road"]["lanes"]) == 9
+    for frame, scene in zip(ep["frames"], seen):
+        v = frame["vehicles"]
+        np.testing.assert_array_equal(v["x"], scene.x)
+        np.testing.assert_array_equal(v["y"], scene.y)
+        np.testing.assert_array_equal(v["speed"], scene.speed)
+        np.testing.assert_array_equal(v["id"], scene.vid)
+        assert v["lane"] == [scene.road.lanes[i].id for i in scene.lane]
+        assert frame["agents"]["observation"].shape == (8, 5, 7)
+        assert (frame["agents"]["action"][frame["agents"]["alive"]] == 1).all()
+    assert ep["metrics"]["reward"] == metrics["reward"]

@@ -102,7 +102,7 @@ def main(argv: list[str] | None = None) -> int:
                 if not args.no_safety:
                     from ldpd.teacher.safety_checker import SafetyChecker
 
-                    checker = SafetyChecker(n_step=5)
+                    checker = SafetyChecker(n_step=5, seed=0)  # as Teacher (safety.seed = 0)
             else:
                 teacher = Teacher({"model": "ldpd_expert/v1", "safety_check": not args.no_safety,
                                    "use_tools": use_tools})

@@ -14,10 +14,12 @@ from ldpd.envs.merge import MergeEnv
 from ldpd.envs.scene import CAV
 
 
-def make_env(scenario: int = 1, n_cav: int = 1, n_hv: int = 1, seed: int = 0, **cfg) -> MergeEnv:
-    """A reset MergeEnv with exactly ``n_cav`` CAVs (rows 0..n_cav-1) and ``n_hv`` HVs."""
+def make_env(scenario: int = 1, n_cav: int = 1, n_hv: int = 1, seed: int = 0,
+             fast_road: bool = False, **cfg) -> MergeEnv:
+    """A reset MergeEnv with exactly ``n_cav`` CAVs (rows 0..n_cav-1) and ``n_hv`` HVs, on
+    highway-env's own Road unless ``fast_road`` (the env's vectorised default)."""
     env = MergeEnv(config={"scenario": scenario, "cav_range": [n_cav, n_cav],
-                           "hv_range": [n_hv, n_hv], **cfg})
+                           "hv_range": [n_hv, n_hv], "fast_road": fast_road, **cfg})
     env.reset(seed=seed)
     return env
 

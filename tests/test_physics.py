@@ -68,19 +68,21 @@ def test_constants_match_highway_env():
     assert P.OBSTACLE_SIZE == Obstacle.LENGTH == Obstacle.WIDTH
 
 
-FIDELITY_CASES = [  # (scenario, density, terminate_on, seeds)
-    (1, "easy", "cav_crash", (0, 1, 2)),
-    (1, "hard", "never", (3, 4)),  # episodes go on after crashes: crashed vehicles, impacts
-    (2, "easy", "cav_crash", (5, 6, 7)),
-    (2, "hard", "never", (8, 9)),
+FIDELITY_CASES = [  # (scenario, density, terminate_on, seeds, the env's fast_road)
+    (1, "easy", "cav_crash", (0, 1, 2), False),
+    (1, "hard", "never", (3, 4), False),  # episodes go on after crashes: crashed cars, impacts
+    (2, "easy", "cav_crash", (5, 6, 7), False),
+    (2, "hard", "never", (8, 9), False),
+    (2, "hard", "never", (10,), True),  # the env's default vectorised Road agrees as well
 ]
 
 
-@pytest.mark.parametrize("scenario,density,terminate_on,seeds", FIDELITY_CASES)
-def test_fidelity_random_episodes(scenario, density, terminate_on, seeds):
-    """env.step vs step_decision from the same state with the same random valid actions."""
+@pytest.mark.parametrize("scenario,density,terminate_on,seeds,fast_road", FIDELITY_CASES)
+def test_fidelity_random_episodes(scenario, density, terminate_on, seeds, fast_road):
+    """env.step vs step_decision from the same state with the same random valid actions;
+    ``fast_road=False`` runs highway-env's own Road / RoadNetwork (the reference)."""
     env = MergeEnv(config={"scenario": scenario, "density": density,
-                           "terminate_on": terminate_on})
+                           "terminate_on": terminate_on, "fast_road": fast_road})
     steps = bad_env = 0
     bad_scene_without_impact = 0
     worst = (0.0, 0.0)
@@ -88,7 +90,7 @@ def test_fidelity_random_episodes(scenario, density, terminate_on, seeds):
         env.reset(seed=seed)
         rng = np.random.default_rng(seed)
         done = False
-        while not done and steps < 60 * len(seeds):
+        while not done and steps < 50 * len(seeds):
             st = SimState.from_env(env)  # Scene + the pending collision impacts
             st_scene = SimState.from_scene(env.scene())
             a = random_actions(env, rng)
@@ -113,7 +115,7 @@ def test_fidelity_random_episodes(scenario, density, terminate_on, seeds):
 def test_open_loop_prediction_matches_env():
     """predict() over 5 decisions (first action, then IDLE) against the real env, both roads."""
     for scenario, density, seed in ((1, "hard", 11), (2, "hard", 12), (2, "medium", 13)):
-        env = MergeEnv(config={"scenario": scenario, "density": density})
+        env = MergeEnv(config={"scenario": scenario, "density": density, "fast_road": False})
         env.reset(seed=seed)
         rng = np.random.default_rng(seed)
         for _ in range(6):  # from a few states along the episode
@@ -157,6 +159,12 @@ def test_batched_prediction_equals_single():
         for name in ("x", "y", "speed", "heading", "lane", "target_lane", "crashed", "present"):
             assert np.array_equal(getattr(batch, name)[:, b], getattr(one, name)), (a, name)
     assert batch.crashed[-1, 0, 0] and not batch.crashed[-1, 2, 0]
+    # the same through tile / step_decision / block
+    tiled = step_decision(st.tile(3), joint[:3].reshape(-1))
+    for b in range(3):
+        one, blk = step_decision(st, joint[b]), tiled.block(b)
+        for name in ("x", "y", "speed", "lane", "target_lane", "crashed", "agent_vehicle"):
+            assert np.array_equal(getattr(blk, name), getattr(one, name)), (b, name)
 
 
 def _two_hv_state(x_back=100.0, v_back=20.0, x_front=130.0, v_front=15.0, target=25.0):

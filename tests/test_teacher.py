@@ -351,6 +351,21 @@ CASES_A = {
 CASES_B = {0: "forever_tools", 1: {"text": "asdf qwerty"}, 2: "text_protocol", 3: {"text": '{"action": "SLOWER"}'}}
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _warm_litellm():
+    """Pay litellm's lazy imports (done inside the first request) before the timed tests, so the
+    1 s timeouts below only ever fire on the scripted stall, even on a loaded machine."""
+    from fake_llm import FakeLLMServer
+
+    from ldpd.teacher.llm import LLMClient, LLMRequest
+
+    with FakeLLMServer() as srv:
+        r = LLMClient("openai/fake", api_base=srv.api_base, timeout_s=60, num_retries=0).complete(
+            LLMRequest(messages=[{"role": "user", "content": "hi"}]))
+        assert r.ok, r.error
+    yield
+
+
 def fake_client(fake_llm, **kw):
     from ldpd.teacher.llm import LLMClient
 
@@ -369,7 +384,7 @@ def test_planner_categories_over_http(fake_llm):
     res = planner.plan(sc)
     assert [r.slot for r in res] == list(range(6))
     by = {r.slot: r for r in res}
-    assert by[0].action == IDLE and by[0].error is None and by[0].turns == 2
+    assert by[0].error is None and by[0].action == IDLE and by[0].turns == 2, by[0]
     assert [t["name"] for t in by[0].tool_calls] == ["conflict_check", "lane_query"]
     assert all(t["ok"] for t in by[0].tool_calls) and "lane is clear" in by[0].reason
     assert by[1].action == SLOWER and by[1].parse_source == "mention"

@@ -2,6 +2,7 @@
 
     python -m ldpd.evaluate checkpoint=RUN_DIR_OR_PT [scenario=.. density=..]
     python -m ldpd.evaluate driver=expert|llm scenario=2 density=hard
+    python -m ldpd.evaluate driver=random            # the random-policy baseline
 
 Without scenario/density on the command line a checkpoint is evaluated where it was trained;
 with them, elsewhere (the paper's cross-density table). Writes ``eval.json`` (and
@@ -23,7 +24,7 @@ from ldpd.config import conf_dir, register  # noqa: E402
 
 register()
 log = logging.getLogger("ldpd")
-DRIVERS = ("expert", "llm")
+DRIVERS = ("expert", "llm", "random")
 
 
 def _overridden(keys: tuple[str, ...]) -> bool:
@@ -41,6 +42,20 @@ def teacher_act(teacher):
         action = torch.as_tensor(d.action, dtype=torch.int64)
         valid = torch.as_tensor(d.valid, dtype=torch.bool)
         td.set(("agents", "action"), torch.where(valid, action, torch.ones_like(action)))
+        return td
+
+    return act
+
+
+def random_act(seed: int):
+    """Uniformly random valid actions (the learning check's baseline)."""
+    import torch
+
+    gen = torch.Generator().manual_seed(seed)
+
+    def act(td, env):
+        mask = td.get(("agents", "action_mask")).float()
+        td.set(("agents", "action"), torch.multinomial(mask, 1, generator=gen).squeeze(-1))
         return td
 
     return act
@@ -77,14 +92,18 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             raise ValueError(f"driver={cfg.driver!r}: allowed values are {', '.join(DRIVERS)}")
         if cfg.driver == "expert":
             cfg.teacher.kind, cfg.teacher.model = "expert", "ldpd_expert/v1"
-        else:
+        elif cfg.driver == "llm":
             cfg.teacher.kind = "llm"
         check(cfg)
-        from ldpd.teacher.teacher import Teacher
-
         env = build_env(cfg, 1, int(cfg.seed))
-        teacher = Teacher(OmegaConf.to_container(cfg.teacher, resolve=True))
-        act = teacher_act(teacher)
+        teacher = None
+        if cfg.driver == "random":
+            act = random_act(int(cfg.seed))
+        else:
+            from ldpd.teacher.teacher import Teacher
+
+            teacher = Teacher(OmegaConf.to_container(cfg.teacher, resolve=True))
+            act = teacher_act(teacher)
         name = f"driver_{cfg.driver}"
     recorder = None
     if cfg.record.enabled:
@@ -97,7 +116,7 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         recorder.close()
     result = {"algo": name, "scenario": int(cfg.scenario), "density": str(cfg.density),
               "seed": int(cfg.seed), **summarise(episodes), **extra}
-    if cfg.driver is not None:
+    if teacher is not None:
         result["teacher"] = teacher.stats_dict()
     write_json(os.path.join(run_dir, "eval.json"), result)
     write_json(os.path.join(run_dir, "eval_episodes.json"), episodes)

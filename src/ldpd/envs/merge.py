@@ -105,6 +105,8 @@ class MergeEnv(AbstractEnv):
         cfg = self.cfg
         self.road = build_road(self.spec_road, rng, record_history=self.config["show_trajectories"],
                                fast=bool(cfg["fast_road"]))
+        self.road.neighbour_vehicles_connected_lanes = bool(
+            self.config["neighbour_vehicles_connected_lanes"])
         lo, hi = C.cav_range(cfg)
         n_cav = int(rng.integers(lo, hi + 1))
         lo, hi = C.hv_range(cfg)
@@ -358,6 +360,8 @@ class MergeEnv(AbstractEnv):
             agent_vehicle=agent_vehicle, action_mask=self.action_masks(),
             target_speeds=np.asarray(self.cfg["target_speeds"], dtype=float),
             hv_params=dict(self.cfg["hv_params"]),
+            impact=np.array([v.impact if getattr(v, "impact", None) is not None
+                             else (np.nan, np.nan) for v in vehicles], dtype=float).reshape(-1, 2),
             dt=1.0 / self.cfg["simulation_frequency"],
             frames=self.cfg["simulation_frequency"] // self.cfg["policy_frequency"],
         )

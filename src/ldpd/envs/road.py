@@ -217,8 +217,9 @@ def _fast_classes():
             pos = np.array([v.position for v in allv], dtype=float)
             diag = np.array([v.diagonal for v in allv], dtype=float)
             speed = np.array([v.speed for v in vs], dtype=float)
-            dist = np.hypot(pos[None, :, 0] - pos[: len(vs), None, 0],
-                            pos[None, :, 1] - pos[: len(vs), None, 1])
+            dx = pos[None, :, 0] - pos[: len(vs), None, 0]
+            dy = pos[None, :, 1] - pos[: len(vs), None, 1]
+            dist = np.sqrt(dx * dx + dy * dy)  # as np.linalg.norm computes it, not hypot
             near = dist <= (diag[: len(vs), None] + diag[None, :]) / 2 + speed[:, None] * dt
             n = len(vs)
             for i in range(n):

@@ -38,6 +38,9 @@ class Scene:
     action_mask: np.ndarray  # bool [A, 5]
     target_speeds: np.ndarray  # the CAVs' five target speeds
     hv_params: dict = field(default_factory=dict)
+    # [N, 2] pending collision displacement that highway-env applies at the next step (NaN rows:
+    # none); None when the backend has no such thing.
+    impact: np.ndarray | None = None
     dt: float = 1.0 / 15
     frames: int = 3  # simulation steps per decision
 

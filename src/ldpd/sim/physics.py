@@ -23,8 +23,14 @@ are over lanes (lane ends, a handful), over the HVs that are mid-lane-change (hi
 rule reads the other vehicles' targets in row order, so it is sequential by nature) and over the
 colliding pairs (rare). No highway-env object is touched here.
 
-Public API: :class:`SimState` (``from_scene``, ``from_env``, ``copy``), :func:`apply_actions`,
-:func:`step_frame`, :func:`step_decision`, :func:`predict` -> :class:`Trajectory`.
+A state can hold a batch of independent copies (``SimState.tile``): blocks of rows that never
+interact, stepped by the same array expressions, which is how :func:`predict` rolls several joint
+actions at once (the Safety Checker's candidates) for about the cost of one.
+
+Public API: :class:`SimState` (``from_scene``, ``from_env``, ``copy``, ``tile``, ``block``),
+:func:`apply_actions`, :func:`step_frame`, :func:`step_decision`, :func:`predict` ->
+:class:`Trajectory`; helpers :func:`neighbours`, :func:`idm_acceleration`, :func:`mobil`,
+:func:`closest_lane`, :func:`speed_to_index`. Fidelity and coverage: ``docs/safety_checker.md``.
 """
 
 from __future__ import annotations
@@ -366,11 +372,13 @@ class SimState:
                    remove_exited: bool = True) -> "SimState":
         """A state from a :class:`~ldpd.envs.scene.Scene`.
 
-        A Scene carries no pending collision ``impact`` (highway-env applies it one frame after
-        the overlap was detected): pass ``impact`` [N, 2] (NaN rows = none) to restore it, e.g.
-        via :meth:`from_env`; without it, the first frame after a collision can differ."""
+        A Scene's ``impact`` [N, 2] (NaN rows = none) restores highway-env's pending collision
+        displacement (applied one frame after the overlap was detected); ``impact=`` overrides
+        it. Without it the first frame after a collision can differ."""
         lt = lane_table(scene.road)
         n = scene.n
+        if impact is None:
+            impact = getattr(scene, "impact", None)
         if impact is None:
             imp = np.zeros((n, 2))
             has = np.zeros(n, dtype=bool)

@@ -141,3 +141,16 @@ def test_wandb_offline_logger(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     runs_ = list((run_dir / "wandb").glob("offline-run-*"))
     assert len(runs_) == 1 and list(runs_[0].glob("*.wandb"))
+
+
+def test_ldpd_distils_then_stops_calling_the_teacher(tmp_path):
+    d = train(tmp_path, "ldpd", "algo=ldpd", "teacher.episodes=3", "train.episodes=6")
+    table = rows(d)
+    assert [int(r["episode"]) for r in table] == [0, 3, 6]
+    during, after = table[1], table[2]
+    assert float(during["kl_weight"]) > 0 and float(during["loss_kl_teacher"]) > 0
+    assert float(during["teacher/requests"]) > 0
+    # after the teaching phase: lambda is 0, no KL term, and not one more LLM request
+    assert float(after["kl_weight"]) == 0 and after["loss_kl_teacher"] == ""
+    assert after["teacher/requests"] == during["teacher/requests"]
+    assert json.loads((d / "eval.json").read_text())["algo"] == "ldpd"

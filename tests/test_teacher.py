@@ -533,3 +533,8 @@ def test_teacher_config_validation():
         Teacher({"modle": "x"})
     with pytest.raises(ValueError, match="epsilon"):
         Teacher({"epsilon": 1.5, "safety_check": False})
+    # config files / OmegaConf str fields hand booleans over as strings
+    assert Teacher({"use_tools": "True", "safety_check": False}).planner.use_tools is True
+    assert Teacher({"use_tools": "false", "safety_check": False}).planner.use_tools is False
+    with pytest.raises(ValueError, match="use_tools"):
+        Teacher({"use_tools": "sometimes", "safety_check": False})

@@ -64,11 +64,13 @@ def random_act(seed: int):
 def evaluate(cfg: DictConfig, run_dir: str) -> dict:
     from ldpd.config import check
     from ldpd.evaluation import run_episodes, student_act, summarise
-    from ldpd.trainer import build_env, build_students, load_checkpoint, seed_everything, write_json
+    from ldpd.trainer import (build_env, build_students, load_checkpoint, quiet_libraries,
+                              seed_everything, write_json)
 
     if (cfg.checkpoint is None) == (cfg.driver is None):
         raise ValueError("give exactly one of checkpoint=PATH or driver=expert|llm")
     seed_everything(int(cfg.seed), int(cfg.threads))
+    quiet_libraries()
     extra: dict = {}
     if cfg.checkpoint is not None:
         state = load_checkpoint(cfg.checkpoint)
@@ -100,9 +102,9 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         if cfg.driver == "random":
             act = random_act(int(cfg.seed))
         else:
-            from ldpd.teacher.teacher import Teacher
+            from ldpd.teacher.transform import make_teacher
 
-            teacher = Teacher(OmegaConf.to_container(cfg.teacher, resolve=True))
+            teacher = make_teacher(cfg.teacher)
             act = teacher_act(teacher)
         name = f"driver_{cfg.driver}"
     recorder = None

@@ -30,6 +30,17 @@ class CSVLogger:
                 csv.writer(f).writerow(self.columns)
 
     def log(self, row: dict) -> None:
+        new = [k for k, v in row.items() if k not in self.columns
+               and (v is None or isinstance(v, (int, float, str)))]
+        if new:  # e.g. a teacher fallback category seen for the first time: widen the table
+            with self.path.open(newline="") as f:
+                old = list(csv.DictReader(f))
+            self.columns += new
+            with self.path.open("w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(self.columns)
+                for r in old:
+                    w.writerow([r.get(c, "") for c in self.columns])
         with self.path.open("a", newline="") as f:
             csv.writer(f).writerow([_fmt(row.get(c)) for c in self.columns])
 

@@ -27,6 +27,12 @@ from ldpd.config import env_overrides
 log = logging.getLogger("ldpd")
 
 
+def quiet_libraries() -> None:
+    """litellm logs every completion at INFO; a teaching phase makes thousands."""
+    for name in ("LiteLLM", "LiteLLM Router", "LiteLLM Proxy", "httpx"):
+        logging.getLogger(name).setLevel(logging.WARNING)
+
+
 def seed_everything(seed: int, threads: int = 1) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
@@ -116,6 +122,7 @@ class Trainer:
         self.run_dir = Path(run_dir)
         (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
         seed_everything(int(cfg.seed), int(cfg.threads))
+        quiet_libraries()
         self.teacher_cfg = cfg.teacher if cfg.teacher.kind != "none" else None
         record = None
         if cfg.record.enabled and int(cfg.record.train_every) > 0:
@@ -259,6 +266,7 @@ class Trainer:
             for batch in collector:
                 if self.episode >= total:
                     break
+                w = self.kl_weight()  # the schedule at the start of this batch
                 done = batch.get(("next", "done")).squeeze(-1)
                 finished = batch.get(("next", "episode"))[done]
                 self.episode += int(done.sum())
@@ -267,7 +275,6 @@ class Trainer:
                                 zip(finished.get("reward").reshape(-1),
                                     finished.get("success").reshape(-1))]
                 self.recent = self.recent[-50:]
-                w = self.kl_weight()
                 last_logs = self.algo.update(batch, kl_weight=w)
                 self._set_teaching()
                 last_logs["kl_weight"] = w

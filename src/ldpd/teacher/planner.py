@@ -35,7 +35,7 @@ from ldpd.teacher.enhancer import ACTION_LABELS, ACTIONS, CAVRecord, Enhancer
 from ldpd.teacher.llm import LLMClient, LLMRequest, LLMResponse
 from ldpd.teacher.tools import TOOLS, ToolContext, parse_react, run_tool, tool_descriptions, tool_schemas
 
-__all__ = ["Planner", "PlanResult", "system_prompt", "REASON_CHARS"]
+__all__ = ["Planner", "PlanResult", "system_prompt", "normalise_use_tools", "REASON_CHARS"]
 
 REASON_CHARS = 400
 
@@ -70,6 +70,20 @@ def system_prompt(use_tools: bool) -> str:
     return head + proto
 
 
+def normalise_use_tools(value: object) -> bool | str | object:
+    """``True``/``False``/``"auto"``; strings from config files ("true", "False", "yes", "0", ...)
+    are mapped onto them (an OmegaConf ``str`` field turns ``use_tools=true`` into ``"True"``)."""
+    if isinstance(value, str):
+        v = value.strip().lower()
+        if v in ("true", "yes", "on", "1"):
+            return True
+        if v in ("false", "no", "off", "0"):
+            return False
+        if v == "auto":
+            return "auto"
+    return value
+
+
 @dataclass
 class PlanResult:
     slot: int
@@ -97,6 +111,7 @@ class Planner:
                  enhancer: Enhancer | None = None, n_step: int = 5, reason_chars: int = REASON_CHARS) -> None:
         if max_turns < 1:
             raise ValueError("max_turns must be >= 1")
+        use_tools = normalise_use_tools(use_tools)
         if use_tools not in (True, False, "auto"):
             raise ValueError(f"use_tools must be True, False or 'auto', got {use_tools!r}")
         self.client = client

@@ -105,6 +105,11 @@ class TeacherTransform(Transform):
         return observation_spec
 
 
+# Keys of the experiment's teacher config that belong to the training schedule, not to the
+# Teacher itself.
+SCHEDULE_KEYS = ("kind", "episodes", "lambda0", "execute")
+
+
 def make_teacher(teacher_cfg):
     from omegaconf import DictConfig, OmegaConf
 
@@ -112,7 +117,7 @@ def make_teacher(teacher_cfg):
 
     cfg = OmegaConf.to_container(teacher_cfg, resolve=True) if isinstance(
         teacher_cfg, DictConfig) else dict(teacher_cfg)
-    return Teacher(cfg)
+    return Teacher({k: v for k, v in cfg.items() if k not in SCHEDULE_KEYS})
 
 
 def attach_teacher(env, teacher_cfg) -> TransformedEnv:
@@ -130,8 +135,14 @@ def attach_teacher(env, teacher_cfg) -> TransformedEnv:
 
 
 def teacher_transform(env) -> TeacherTransform | None:
-    if isinstance(env, TransformedEnv) and isinstance(env.transform, TeacherTransform):
-        return env.transform
+    from torchrl.envs import Compose
+
+    if not isinstance(env, TransformedEnv):
+        return None
+    t = env.transform
+    for cand in (t if isinstance(t, Compose) else [t]):
+        if isinstance(cand, TeacherTransform):
+            return cand
     return None
 
 

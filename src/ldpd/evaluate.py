@@ -42,6 +42,11 @@ def teacher_act(teacher):
         action = torch.as_tensor(d.action, dtype=torch.int64)
         valid = torch.as_tensor(d.valid, dtype=torch.bool)
         td.set(("agents", "action"), torch.where(valid, action, torch.ones_like(action)))
+        # what the recorder shows as the teacher's advice
+        td.set(("agents", "teacher_action"), action)
+        td.set(("agents", "teacher_valid"), valid)
+        td.set(("agents", "teacher_corrected"), torch.as_tensor(d.corrected, dtype=torch.bool))
+        act.last_reasoning = list(d.reasoning)
         return td
 
     return act

@@ -29,7 +29,8 @@ def student_act(actor, deterministic: bool = True) -> Act:
     return act
 
 
-def make_frame(scene, td: TensorDict, reward: torch.Tensor) -> dict:
+def make_frame(scene, td: TensorDict, reward: torch.Tensor,
+               reasoning: list[str] | None = None) -> dict:
     """One MCAP frame (ldpd.record's format): the agents' observation, mask and action at a
     decision step, the reward it earned, and the vehicles as that step left them (``scene``, so
     a crash shows in the episode's last frame)."""
@@ -55,7 +56,7 @@ def make_frame(scene, td: TensorDict, reward: torch.Tensor) -> dict:
             "action": agents.get("teacher_action").numpy().astype(np.int64),
             "corrected": agents.get("teacher_corrected").numpy()
             if "teacher_corrected" in agents.keys() else np.zeros(len(vehicle_id), bool),
-            "reasoning": list(td.get("teacher_reasoning", None) or [""] * len(vehicle_id)),
+            "reasoning": list(reasoning) if reasoning else [""] * len(vehicle_id),
         }
     return frame
 
@@ -77,7 +78,8 @@ def run_episodes(env, act: Act, seeds, recorder=None, phase: str = "eval",
             td = act(td, env)
             td = env.step(td)
             if recording:
-                recorder.log_step(make_frame(base.scene(), td, td.get(("next", "agents", "reward"))))
+                recorder.log_step(make_frame(base.scene(), td, td.get(("next", "agents", "reward")),
+                                             getattr(act, "last_reasoning", None)))
             if bool(td.get(("next", "done"))):
                 break
             td = step_mdp(td)

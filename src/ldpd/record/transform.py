@@ -56,8 +56,10 @@ class RecordTransform(Transform):
         from ldpd.evaluation import make_frame
 
         base = self._base()
+        # the teacher's text for the state this action was chosen in (TeacherTransform sets it)
         self.recorder.log_step(make_frame(base.scene(), tensordict,
-                                          next_tensordict.get(("agents", "reward"))))
+                                          next_tensordict.get(("agents", "reward")),
+                                          getattr(base, "teacher_reasoning", None)))
         if bool(next_tensordict.get("done")):
             self.recorder.end_episode(dict(base.last_info.get("episode", {})))
             self.recording = False

@@ -40,6 +40,9 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from . import xp as X
+from .xp import ns
+
 # ---------------------------------------------------------------------------------------------
 # highway-env constants (ControlledVehicle, Vehicle, AbstractLane, RoadObject, utils). A test
 # checks them against the installed highway-env.
@@ -78,11 +81,13 @@ DEFAULT_HV_PARAMS = {
 
 def not_zero(x: np.ndarray, eps: float = NOT_ZERO_EPS) -> np.ndarray:
     """``utils.not_zero`` element-wise: x if |x| > eps, else +-eps (sign of x, +eps at 0)."""
-    return np.where(np.abs(x) > eps, x, np.where(x >= 0, eps, -eps))
+    xp = ns(x)
+    return xp.where(xp.abs(x) > eps, x, xp.where(x >= 0, eps, -eps))
 
 
 def wrap_to_pi(x: np.ndarray) -> np.ndarray:
-    return np.mod(x + np.pi, 2 * np.pi) - np.pi
+    xp = ns(x)
+    return xp.mod(x + np.pi, 2 * np.pi) - np.pi
 
 
 # ---------------------------------------------------------------------------------------------
@@ -121,16 +126,50 @@ class LaneTable:
     merge_end: float
     road_end: float
     obstacle: tuple[float, float]
+    # The numpy table this one was converted from (``to``); None for a numpy table. Python-level
+    # loops over lanes read their per-lane scalars from the host table.
+    host: object = None
+    xp: object = np
 
     @property
     def n(self) -> int:
         return len(self.ids)
+
+    @property
+    def h(self) -> "LaneTable":
+        return self if self.host is None else self.host
+
+    def to(self, device="cpu", dtype=None) -> "LaneTable":
+        """The same table as torch tensors on ``device`` (float ``dtype``, default float64),
+        cached per (device, dtype)."""
+        import torch
+
+        host = self.h
+        dtype = dtype or torch.float64
+        key = (str(torch.device(device)), dtype)
+        cache = host.__dict__.setdefault("_to_cache", {})
+        if key in cache:
+            return cache[key]
+        xp = X.torch_ns(torch.device(device), dtype)
+        kw = {}
+        for f in fields(host):
+            v = getattr(host, f.name)
+            if isinstance(v, np.ndarray):
+                v = xp.t(v, float if v.dtype.kind == "f" else None)
+            kw[f.name] = v
+        kw["next_roads"] = tuple(tuple(xp.t(a) for a in roads) for roads in host.next_roads)
+        kw["host"] = host
+        kw["xp"] = xp
+        out = LaneTable(**kw)
+        cache[key] = out
+        return out
 
     def local(self, x: np.ndarray, y: np.ndarray, lanes: np.ndarray | None = None):
         """highway-env ``lane.local_coordinates`` of points: (longitudinal, lateral).
 
         ``lanes=None``: every lane x every point, shape [n_lanes, P]; else one lane per point.
         """
+        xp = self.xp
         if lanes is None:
             x0, y0 = self.x0[:, None], self.y0[:, None]
             amp, puls, phase, sine = (self.amp[:, None], self.puls[:, None], self.phase[:, None],
@@ -142,10 +181,11 @@ class LaneTable:
         s = x - x0
         r = y - y0
         if self.has_sine:
-            r = np.where(sine, r - amp * np.sin(puls * s + phase), r)
+            r = xp.where(sine, r - amp * xp.sin(puls * s + phase), r)
         return s, r
 
     def heading_at(self, s: np.ndarray, lanes: np.ndarray | None = None) -> np.ndarray:
+        xp = self.xp
         if lanes is None:
             amp, puls, phase, sine = (self.amp[:, None], self.puls[:, None], self.phase[:, None],
                                       self.sine[:, None])
@@ -153,8 +193,8 @@ class LaneTable:
             amp, puls, phase, sine = (self.amp[lanes], self.puls[lanes], self.phase[lanes],
                                       self.sine[lanes])
         if not self.has_sine:
-            return np.zeros(np.shape(s))
-        return np.where(sine, np.arctan(amp * puls * np.cos(puls * s + phase)), 0.0)
+            return xp.zeros(xp.shape(s))
+        return xp.where(sine, xp.arctan(amp * puls * xp.cos(puls * s + phase)), 0.0)
 
 
 @functools.lru_cache(maxsize=32)
@@ -216,30 +256,29 @@ def lane_table(spec) -> LaneTable:
 def closest_lane(lt: LaneTable, x, y, heading) -> np.ndarray:
     """``RoadNetwork.get_closest_lane_index(position, heading)``: argmin of
     ``distance_with_heading`` over the lanes in graph order (first minimum wins)."""
+    xp = lt.xp
     s, r = lt.local(x, y)
-    ang = np.abs(wrap_to_pi(heading - lt.heading_at(s)))
+    ang = xp.abs(wrap_to_pi(heading - lt.heading_at(s)))
     L = lt.length[:, None]
-    d = np.abs(r) + np.maximum(s - L, 0) + np.maximum(0 - s, 0) + 1.0 * ang
-    return lt.graph_order[np.argmin(d[lt.graph_order], axis=0)]
+    d = xp.abs(r) + xp.maximum(s - L, 0) + xp.maximum(0 - s, 0) + 1.0 * ang
+    return lt.graph_order[xp.argmin(d[lt.graph_order], axis=0)]
 
 
 def lane_distance_l1(lt: LaneTable, lane: int, px, py):
     """``lane.distance(position)``: |lateral| + distance beyond either end."""
-    s, r = lt.local(px, py, np.full(np.shape(px), lane))
-    return np.abs(r) + np.maximum(s - lt.length[lane], 0) + np.maximum(0 - s, 0)
+    xp = lt.xp
+    s, r = lt.local(px, py, xp.full(xp.shape(px), lane))
+    return xp.abs(r) + xp.maximum(s - lt.length[lane], 0) + xp.maximum(0 - s, 0)
 
 
 def reachable(lt: LaneTable, lanes: np.ndarray, x, y) -> np.ndarray:
     """``lane.is_reachable_from(position)`` (False for -1 lanes)."""
+    xp = lt.xp
     ok = lanes >= 0
-    li = np.where(ok, lanes, 0)
+    li = xp.where(ok, lanes, 0)
     s, r = lt.local(x, y, li)
-    close = (np.abs(r) <= 2 * lt.width[li]) & (0 <= s) & (s < lt.length[li] + LANE_VEHICLE_LENGTH)
+    close = (xp.abs(r) <= 2 * lt.width[li]) & (0 <= s) & (s < lt.length[li] + LANE_VEHICLE_LENGTH)
     return ok & ~lt.forbidden[li] & close
-
-
-# ---------------------------------------------------------------------------------------------
-# State
 
 
 # ---------------------------------------------------------------------------------------------
@@ -268,6 +307,7 @@ class HVParams:
 _ARRAYS = ("x", "y", "heading", "speed", "length", "width", "kind", "vid", "lane", "target_lane",
            "target_speed", "speed_index", "crashed", "timer", "present", "impact", "has_impact",
            "steering", "acceleration", "agent_vehicle")
+_STATIC = ("target_speeds", "obj_x", "obj_y", "obj_heading", "obj_length", "obj_width")
 
 
 @dataclass
@@ -333,7 +373,32 @@ class SimState:
     def copy(self) -> "SimState":
         kw = {f.name: getattr(self, f.name) for f in fields(self)}
         for name in _ARRAYS:
-            kw[name] = kw[name].copy()
+            kw[name] = X.copy(kw[name])
+        return SimState(**kw)
+
+    @property
+    def xp(self):
+        return self.lanes.xp
+
+    def to(self, device="cpu", dtype=None) -> "SimState":
+        """A copy with every array as a torch tensor on ``device`` (floats as ``dtype``, default
+        float64): the same functions then step it with torch operations."""
+        lt = self.lanes.to(device, dtype)
+        xp = lt.xp
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        for name in _ARRAYS + _STATIC:
+            a = X.to_numpy(kw[name])
+            kw[name] = xp.array(a, float if a.dtype.kind == "f" else None)
+        kw["lanes"] = lt
+        return SimState(**kw)
+
+    def numpy(self) -> "SimState":
+        """A copy with numpy arrays (the inverse of :meth:`to`)."""
+        kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        for name in _ARRAYS + _STATIC:
+            a = X.to_numpy(kw[name])
+            kw[name] = np.array(a, dtype=np.float64 if a.dtype.kind == "f" else a.dtype)
+        kw["lanes"] = self.lanes.h
         return SimState(**kw)
 
     def tile(self, nb: int) -> "SimState":
@@ -341,12 +406,13 @@ class SimState:
         if self.nb != 1:
             raise ValueError("tile() needs a single state (nb == 1)")
         kw = {f.name: getattr(self, f.name) for f in fields(self)}
+        xp = self.xp
         for name in _ARRAYS:
             a = kw[name]
-            kw[name] = np.tile(a, (nb,) + (1,) * (a.ndim - 1))
+            kw[name] = xp.tile(a, (nb,) + (1,) * (a.ndim - 1))
         av = self.agent_vehicle
-        offs = np.repeat(np.arange(nb) * self.n, av.shape[0])
-        kw["agent_vehicle"] = np.where(np.tile(av, nb) >= 0, np.tile(av, nb) + offs, -1)
+        offs = xp.repeat(xp.arange(nb) * self.n, av.shape[0])
+        kw["agent_vehicle"] = xp.where(xp.tile(av, (nb,)) >= 0, xp.tile(av, (nb,)) + offs, -1)
         kw["nb"] = int(nb)
         return SimState(**kw)
 
@@ -356,15 +422,15 @@ class SimState:
         kw = {f.name: getattr(self, f.name) for f in fields(self)}
         for name in _ARRAYS:
             a = kw[name]
-            kw[name] = (a[b * A:(b + 1) * A] if name == "agent_vehicle" else a[b * N:(b + 1) * N]).copy()
-        kw["agent_vehicle"] = np.where(kw["agent_vehicle"] >= 0, kw["agent_vehicle"] - b * N, -1)
+            kw[name] = X.copy(a[b * A:(b + 1) * A] if name == "agent_vehicle" else a[b * N:(b + 1) * N])
+        kw["agent_vehicle"] = self.xp.where(kw["agent_vehicle"] >= 0, kw["agent_vehicle"] - b * N, -1)
         kw["nb"] = 1
         return SimState(**kw)
 
     def alive_agents(self) -> np.ndarray:
         """bool [nb * A]: slots whose CAV is on the road and not crashed (``MergeEnv._alive``)."""
         av = self.agent_vehicle
-        row = np.where(av >= 0, av, 0)
+        row = self.xp.where(av >= 0, av, 0)
         return (av >= 0) & self.present[row] & ~self.crashed[row]
 
     @classmethod
@@ -434,29 +500,44 @@ def _block_cols(B: int, N: int, Mo: int) -> np.ndarray:
                            np.broadcast_to(np.arange(B * N, B * N + Mo), (B, Mo))], axis=1)
 
 
+_XCACHE: dict = {}
+
+
+def _cached(xp, fn, *args):
+    """``fn(*args)`` (an lru-cached numpy index table) in namespace ``xp`` (cached per device)."""
+    if xp is np:
+        return fn(*args)
+    key = (fn.__name__, args, str(xp.device))
+    out = _XCACHE.get(key)
+    if out is None:
+        out = _XCACHE[key] = xp.t(fn(*args))
+    return out
+
+
 class _Ctx:
-    __slots__ = ("B", "N", "BN", "K", "ox", "ov", "oc", "os", "ovx", "ovy", "x0e", "free",
+    __slots__ = ("xp", "B", "N", "BN", "K", "ox", "ov", "oc", "os", "ovx", "ovy", "x0e", "free",
                  "gap0", "S", "on")
 
     def __init__(self, st: SimState):
         lt, hp = st.lanes, st.hv
+        xp = self.xp = lt.xp
         B, N, Mo = st.nb, st.n_per, st.obj_x.shape[0]
         self.B, self.N, self.BN, self.K = B, N, B * N, N + Mo
-        self.ox = np.concatenate([st.x, st.obj_x])
-        oh = np.concatenate([st.heading, st.obj_heading])
-        self.ov = np.concatenate([st.speed, np.zeros(Mo)])
-        self.oc, self.os = np.cos(oh), np.sin(oh)
+        self.ox = xp.concatenate([st.x, st.obj_x])
+        oh = xp.concatenate([st.heading, st.obj_heading])
+        self.ov = xp.concatenate([st.speed, xp.zeros(Mo)])
+        self.oc, self.os = xp.cos(oh), xp.sin(oh)
         self.ovx, self.ovy = self.ov * self.oc, self.ov * self.os
         # Every object on every lane: local coordinates and on_lane(margin=1).
-        S, LAT = lt.local(self.ox, np.concatenate([st.y, st.obj_y]))
-        on = ((np.abs(LAT) <= lt.width[:, None] / 2 + NEIGHBOUR_MARGIN)
+        S, LAT = lt.local(self.ox, xp.concatenate([st.y, st.obj_y]))
+        on = ((xp.abs(LAT) <= lt.width[:, None] / 2 + NEIGHBOUR_MARGIN)
               & (-LANE_VEHICLE_LENGTH <= S) & (S < lt.length[:, None] + LANE_VEHICLE_LENGTH))
         on[:, :self.BN] &= st.present
         self.S, self.on = S, on
         # IDM terms of each vehicle as an ego (its own lane's speed limit and coordinates).
         A = hp.COMFORT_ACC_MAX
-        v0 = np.clip(st.target_speed, 0, lt.speed_limit[st.lane])
-        self.free = A * (1 - np.power(np.maximum(st.speed, 0) / np.abs(not_zero(v0)), hp.DELTA))
+        v0 = xp.clip(st.target_speed, 0, lt.speed_limit[st.lane])
+        self.free = A * (1 - xp.power(xp.maximum(st.speed, 0) / xp.abs(not_zero(v0)), hp.DELTA))
         self.gap0 = hp.DISTANCE_WANTED + st.speed * hp.TIME_WANTED
         self.x0e = lt.x0[st.lane]
 
@@ -465,29 +546,30 @@ class _Ctx:
         of e's block then the objects, those on_lane(margin=1) of the lane. front: s_e <= s_o,
         the smallest s_o, a later object wins ties; rear: s_o < s_e, the largest s_o, the first
         wins ties. Global object indices, -1 for None."""
+        xp = self.xp
         Q = e.shape[0]
         if self.B == 1:
             cols = None
             Sq, onq = self.S[lanes], self.on[lanes]
-            notself = np.arange(self.K)[None, :] != e[:, None]
+            notself = xp.arange(self.K)[None, :] != e[:, None]
         else:
-            cols = _block_cols(self.B, self.N, self.K - self.N)[e // self.N]
+            cols = _cached(xp, _block_cols, self.B, self.N, self.K - self.N)[e // self.N]
             Sq, onq = self.S[lanes[:, None], cols], self.on[lanes[:, None], cols]
             notself = cols != e[:, None]
         se = self.S[lanes, e][:, None]
         cand = onq & notself
         fr = cand & (se <= Sq)
-        fk = self.K - 1 - np.argmin(np.where(fr, Sq, np.inf)[:, ::-1], axis=1)
+        fk = self.K - 1 - xp.argmin(X.flip_last(xp.where(fr, Sq, xp.inf)), axis=1)
         if cols is not None:
-            fk = cols[np.arange(Q), fk]
-        front = np.where(fr.any(axis=1), fk, -1)
+            fk = cols[xp.arange(Q), fk]
+        front = xp.where(fr.any(axis=1), fk, -1)
         if not rear:
             return front, None
         rr = cand & (Sq < se)
-        rk = np.argmax(np.where(rr, Sq, -np.inf), axis=1)
+        rk = xp.argmax(xp.where(rr, Sq, -xp.inf), axis=1)
         if cols is not None:
-            rk = cols[np.arange(Q), rk]
-        return front, np.where(rr.any(axis=1), rk, -1)
+            rk = cols[xp.arange(Q), rk]
+        return front, xp.where(rr.any(axis=1), rk, -1)
 
 
 def _two_sqrt_ab(hp: HVParams) -> float:
@@ -504,75 +586,82 @@ def _desired_gap(st: SimState, ctx: _Ctx, e: np.ndarray, f: np.ndarray) -> np.nd
 def _idm(st: SimState, ctx: _Ctx, ego: np.ndarray, front: np.ndarray) -> np.ndarray:
     """``IDMVehicle.acceleration(ego_vehicle=ego, front_vehicle=front)`` with the HVs'
     parameters; ego/front index vehicles then objects, -1 = None. 0 for no ego or an obstacle."""
+    xp = ctx.xp
     valid = (ego >= 0) & (ego < ctx.BN)
-    e = np.where(valid, ego, 0)
+    e = xp.where(valid, ego, 0)
     hasf = front >= 0
-    f = np.where(hasf, front, 0)
+    f = xp.where(hasf, front, 0)
     x0 = ctx.x0e[e]
     d = (ctx.ox[f] - x0) - (ctx.ox[e] - x0)
     q = _desired_gap(st, ctx, e, f) / not_zero(d)
-    acc = ctx.free[e] - np.where(hasf, st.hv.COMFORT_ACC_MAX * (q * q), 0.0)
-    return np.where(valid, acc, 0.0)
+    acc = ctx.free[e] - xp.where(hasf, st.hv.COMFORT_ACC_MAX * (q * q), 0.0)
+    return xp.where(valid, acc, 0.0)
 
 
 def _follow_road(st: SimState, mask: np.ndarray) -> None:
     """``ControlledVehicle.follow_road`` for the rows in ``mask`` (in place on target_lane):
     past ``length - VEHICLE_LENGTH / 2`` of the target lane, switch to ``next_lane``."""
     lt = st.lanes
-    tl = st.target_lane.copy()
+    xp, h = lt.xp, lt.h
+    tl = X.copy(st.target_lane)
     s = st.x - lt.x0[tl]  # target lane longitudinal
     need = mask & (s > lt.length[tl] - LANE_VEHICLE_LENGTH / 2)
     if not need.any():
         return
-    rows = np.flatnonzero(need)
-    for L in np.unique(tl[rows]):
+    rows = xp.flatnonzero(need)
+    for L in X.to_list(xp.unique(tl[rows])):
         r = rows[tl[rows] == L]
         roads = lt.next_roads[L]
         if not roads:  # no road leaves this lane's end node: KeyError -> stay
             continue
         # Projected position on the current target lane: lane.position(long, 0).
-        long, _ = lt.local(st.x[r], st.y[r], np.full(r.shape, L))
+        long, _ = lt.local(st.x[r], st.y[r], xp.full(r.shape, L))
         px = lt.x0[L] + long
-        py = lt.y0[L] + (lt.amp[L] * np.sin(lt.puls[L] * long + lt.phase[L]) if lt.sine[L]
-                         else np.zeros(r.shape))
-        best_lane = np.full(r.shape, -1, dtype=np.int64)
-        best_d = np.full(r.shape, np.inf)
-        for road_lanes in roads:  # next_lane: the next road whose chosen lane is closest
-            if len(road_lanes) == lt.road_n[L]:  # same lane count: keep the lane id
-                cand = np.full(r.shape, road_lanes[lt.lid[L]])
-                dist = lane_distance_l1(lt, int(road_lanes[lt.lid[L]]), px, py)
+        py = lt.y0[L] + (lt.amp[L] * xp.sin(lt.puls[L] * long + lt.phase[L]) if h.sine[L]
+                         else xp.zeros(r.shape))
+        best_lane = xp.full(r.shape, -1, dtype=np.int64)
+        best_d = xp.full(r.shape, np.inf, dtype=float)
+        for road_lanes, host_lanes in zip(roads, h.next_roads[L]):
+            # next_lane: the next road whose chosen lane is closest
+            if len(host_lanes) == h.road_n[L]:  # same lane count: keep the lane id
+                nl = int(host_lanes[h.lid[L]])
+                cand = xp.full(r.shape, nl, dtype=np.int64)
+                dist = lane_distance_l1(lt, nl, px, py)
             else:  # the closest lane (first minimum)
-                ds = np.stack([lane_distance_l1(lt, int(l), px, py) for l in road_lanes])
-                k = np.argmin(ds, axis=0)
+                ds = xp.stack([lane_distance_l1(lt, int(l), px, py) for l in host_lanes])
+                k = xp.argmin(ds, axis=0)
                 cand = road_lanes[k]
-                dist = ds[k, np.arange(r.shape[0])]
+                dist = ds[k, xp.arange(r.shape[0])]
             better = dist < best_d
-            best_lane = np.where(better, cand, best_lane)
-            best_d = np.where(better, dist, best_d)
+            best_lane = xp.where(better, cand, best_lane)
+            best_d = xp.where(better, dist, best_d)
         st.target_lane[r] = best_lane
 
 
 def _steering(st: SimState, rows: np.ndarray) -> np.ndarray:
     """``ControlledVehicle.steering_control(target_lane)`` for ``rows``."""
     lt = st.lanes
+    xp = lt.xp
     tl = st.target_lane[rows]
     v, h = st.speed[rows], st.heading[rows]
     long, lat = lt.local(st.x[rows], st.y[rows], tl)
     fut = lt.heading_at(long + v * TAU_PURSUIT, tl)
     nz = not_zero(v)
-    head_cmd = np.arcsin(np.clip(-KP_LATERAL * lat / nz, -1, 1))
-    head_ref = fut + np.clip(head_cmd, -np.pi / 4, np.pi / 4)
+    head_cmd = xp.arcsin(xp.clip(-KP_LATERAL * lat / nz, -1, 1))
+    head_ref = fut + xp.clip(head_cmd, -np.pi / 4, np.pi / 4)
     rate = KP_HEADING * wrap_to_pi(head_ref - h)
-    slip = np.arcsin(np.clip(st.length[rows] / 2 / nz * rate, -1, 1))
-    steer = np.arctan(2 * np.tan(slip))
-    return np.clip(steer, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
+    slip = xp.arcsin(xp.clip(st.length[rows] / 2 / nz * rate, -1, 1))
+    steer = xp.arctan(2 * xp.tan(slip))
+    return xp.clip(steer, -MAX_STEERING_ANGLE, MAX_STEERING_ANGLE)
 
 
 def speed_to_index(speed: np.ndarray, target_speeds: np.ndarray) -> np.ndarray:
     """``MDPVehicle.speed_to_index`` (uniform target speeds, rounding half to even)."""
+    xp = ns(speed)
     ts = target_speeds
+    n = ts.shape[0]
     x = (speed - ts[0]) / (ts[-1] - ts[0])
-    return np.clip(np.round(x * (ts.size - 1)), 0, ts.size - 1).astype(np.int64)
+    return X.as_int(xp.clip(xp.round(x * (n - 1)), 0, n - 1))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -580,7 +669,8 @@ def speed_to_index(speed: np.ndarray, target_speeds: np.ndarray) -> np.ndarray:
 
 
 def _apply_actions_inplace(st: SimState, actions) -> None:
-    a = np.asarray(actions).reshape(-1)
+    xp = st.xp
+    a = xp.asarray(actions).reshape(-1)
     if a.shape[0] != st.agent_vehicle.shape[0]:
         raise ValueError(f"actions: expected {st.agent_vehicle.shape[0]} (one per agent slot"
                          f"{' per block' if st.nb > 1 else ''}), got {a.shape[0]}")
@@ -591,7 +681,7 @@ def _apply_actions_inplace(st: SimState, actions) -> None:
         return
     rows = st.agent_vehicle[alive]
     act = a[alive]
-    mask = np.zeros(st.n, dtype=bool)
+    mask = xp.zeros(st.n, dtype=bool)
     mask[rows] = True
     _follow_road(st, mask)  # ControlledVehicle.act starts with follow_road
     lt = st.lanes
@@ -599,8 +689,9 @@ def _apply_actions_inplace(st: SimState, actions) -> None:
     sp = (act == FASTER) | (act == SLOWER)
     if sp.any():
         r = rows[sp]
-        idx = speed_to_index(st.speed[r], st.target_speeds) + np.where(act[sp] == FASTER, 1, -1)
-        idx = np.clip(idx, 0, st.target_speeds.size - 1)
+        n = st.target_speeds.shape[0]
+        idx = speed_to_index(st.speed[r], st.target_speeds) + xp.where(act[sp] == FASTER, 1, -1)
+        idx = xp.clip(idx, 0, n - 1)
         st.speed_index[r] = idx
         st.target_speed[r] = st.target_speeds[idx]
     # LANE_LEFT / LANE_RIGHT: relative to the target lane, if reachable.
@@ -608,10 +699,10 @@ def _apply_actions_inplace(st: SimState, actions) -> None:
     if lc.any():
         r = rows[lc]
         t = st.target_lane[r]
-        new_id = np.clip(lt.lid[t] + np.where(act[lc] == LANE_RIGHT, 1, -1), 0, lt.road_n[t] - 1)
+        new_id = xp.clip(lt.lid[t] + xp.where(act[lc] == LANE_RIGHT, 1, -1), 0, lt.road_n[t] - 1)
         new_lane = lt.road_lane[lt.road[t], new_id]
         ok = reachable(lt, new_lane, st.x[r], st.y[r])
-        st.target_lane[r] = np.where(ok, new_lane, t)
+        st.target_lane[r] = xp.where(ok, new_lane, t)
 
 
 def apply_actions(state: SimState, actions) -> SimState:

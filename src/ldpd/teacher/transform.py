@@ -59,10 +59,6 @@ class TeacherTransform(Transform):
         self.teacher = teacher
         self.n_agents = n_agents
         self.active = True
-        self.last_reasoning: list[list[str]] = []
-
-    def _scenes(self) -> list:
-        return [e.scene() for e in _sub_envs(self.parent)]
 
     def _advise(self, td: TensorDictBase) -> TensorDictBase:
         batch = td.batch_size
@@ -71,17 +67,19 @@ class TeacherTransform(Transform):
         probs = torch.zeros((*batch, A, N_ACTIONS), dtype=torch.float32)
         valid = torch.zeros((*batch, A), dtype=torch.bool)
         corrected = torch.zeros((*batch, A), dtype=torch.bool)
-        self.last_reasoning = []
+        envs = _sub_envs(self.parent)
+        for e in envs:
+            e.teacher_reasoning = None  # read by the recorder of that env
         if self.active:
             flat = (action.view(-1, A), probs.view(-1, A, N_ACTIONS), valid.view(-1, A),
                     corrected.view(-1, A))
-            for i, scene in enumerate(self._scenes()):
-                d = self.teacher.decide(scene)
+            for i, e in enumerate(envs):
+                d = self.teacher.decide(e.scene())
+                e.teacher_reasoning = list(d.reasoning)
                 flat[0][i] = torch.as_tensor(d.action, dtype=torch.int64)
                 flat[1][i] = torch.as_tensor(d.probs, dtype=torch.float32)
                 flat[2][i] = torch.as_tensor(d.valid, dtype=torch.bool)
                 flat[3][i] = torch.as_tensor(d.corrected, dtype=torch.bool)
-                self.last_reasoning.append(list(d.reasoning))
         td.set(KEYS["action"], action)
         td.set(KEYS["probs"], probs)
         td.set(KEYS["valid"], valid)

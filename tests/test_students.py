@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 from omegaconf import OmegaConf
@@ -11,8 +12,8 @@ from omegaconf import OmegaConf
 from ldpd.config import AlgoConfig
 from ldpd.envs import make_env
 from ldpd.students.algorithms import ALGORITHMS, prepare_batch
-from ldpd.students.distill import (kl_divergence, kl_to_teacher, kl_weight,
-                                   teacher_distribution)
+from ldpd.students.distill import kl_divergence, kl_to_teacher, kl_weight
+from ldpd.teacher.teacher import teacher_probs
 from ldpd.students.networks import make_actor, make_critic
 
 
@@ -107,11 +108,10 @@ def test_kl_value_and_gradient_on_known_distributions():
 
 
 def test_teacher_distribution_masks_and_floors():
-    mask = torch.tensor([[True, True, False, True, True]])
-    p = teacher_distribution(torch.tensor([3]), mask, epsilon=0.01)
+    mask = np.array([[True, True, False, True, True]])
+    p = teacher_probs(np.array([3]), mask, np.array([True]), epsilon=0.01)
     assert p[0, 2] == 0 and float(p.sum()) == pytest.approx(1.0)
-    assert float(p[0, 3]) == pytest.approx(1.01 / 1.04)
-    assert float(p[0, 0]) == pytest.approx(0.01 / 1.04)
+    assert float(p[0, 3]) == pytest.approx(0.97) and float(p[0, 0]) == pytest.approx(0.01)
 
 
 def test_kl_to_teacher_only_valid_alive_slots():
@@ -119,7 +119,8 @@ def test_kl_to_teacher_only_valid_alive_slots():
     td = make_env(1, "easy", seed=0).reset()
     n = td["agents", "alive"].shape[0]
     mask = td["agents", "action_mask"]
-    td["agents", "teacher_probs"] = teacher_distribution(torch.full((n,), 1), mask, 0.01)
+    td["agents", "teacher_probs"] = torch.from_numpy(teacher_probs(
+        np.ones(n, dtype=np.int64), mask.numpy(), np.ones(n, dtype=bool), 0.01))
     td["agents", "teacher_valid"] = torch.zeros(n, dtype=torch.bool)
     assert kl_to_teacher(actor, td) is None
     td["agents", "teacher_valid"][0] = True

@@ -136,6 +136,11 @@ class LaneTable:
         return len(self.ids)
 
     @property
+    def sine_rows(self) -> list:
+        """Rows of the sine lanes (a python list: indexes numpy and torch alike)."""
+        return [int(i) for i in np.flatnonzero(self.sine)]
+
+    @property
     def h(self) -> "LaneTable":
         return self if self.host is None else self.host
 
@@ -171,9 +176,13 @@ class LaneTable:
         """
         xp = self.xp
         if lanes is None:
-            x0, y0 = self.x0[:, None], self.y0[:, None]
-            amp, puls, phase, sine = (self.amp[:, None], self.puls[:, None], self.phase[:, None],
-                                      self.sine[:, None])
+            s = x - self.x0[:, None]
+            r = y - self.y0[:, None]
+            if self.has_sine:  # only the sine lanes' rows change (same values as a where)
+                k = self.h.sine_rows
+                r[k] = r[k] - self.amp[k][:, None] * xp.sin(self.puls[k][:, None] * s[k]
+                                                          + self.phase[k][:, None])
+            return s, r
         else:
             x0, y0, amp, puls, phase, sine = (self.x0[lanes], self.y0[lanes], self.amp[lanes],
                                               self.puls[lanes], self.phase[lanes], self.sine[lanes])
@@ -186,14 +195,17 @@ class LaneTable:
 
     def heading_at(self, s: np.ndarray, lanes: np.ndarray | None = None) -> np.ndarray:
         xp = self.xp
+        if not self.has_sine:
+            return xp.zeros(xp.shape(s))
         if lanes is None:
-            amp, puls, phase, sine = (self.amp[:, None], self.puls[:, None], self.phase[:, None],
-                                      self.sine[:, None])
+            out = xp.zeros(xp.shape(s))
+            k = self.h.sine_rows
+            out[k] = xp.arctan(self.amp[k][:, None] * self.puls[k][:, None]
+                               * xp.cos(self.puls[k][:, None] * s[k] + self.phase[k][:, None]))
+            return out
         else:
             amp, puls, phase, sine = (self.amp[lanes], self.puls[lanes], self.phase[lanes],
                                       self.sine[lanes])
-        if not self.has_sine:
-            return xp.zeros(xp.shape(s))
         return xp.where(sine, xp.arctan(amp * puls * xp.cos(puls * s + phase)), 0.0)
 
 
@@ -510,7 +522,8 @@ def _cached(xp, fn, *args):
     key = (fn.__name__, args, str(xp.device))
     out = _XCACHE.get(key)
     if out is None:
-        out = _XCACHE[key] = xp.t(fn(*args))
+        v = fn(*args)
+        out = _XCACHE[key] = tuple(xp.t(a) for a in v) if isinstance(v, tuple) else xp.t(v)
     return out
 
 
@@ -719,6 +732,7 @@ def apply_actions(state: SimState, actions) -> SimState:
 
 def _act_inplace(st: SimState) -> None:
     lt, hp = st.lanes, st.hv
+    xp = lt.xp
     N = st.n
     if N == 0:
         return
@@ -726,7 +740,7 @@ def _act_inplace(st: SimState) -> None:
     is_hv = st.kind == HV
     hv_act = st.present & is_hv & ~st.crashed  # IDMVehicle.act returns early when crashed
     ctl = st.present & (~is_hv | ~st.crashed)  # vehicles that run follow_road + steering
-    tgt_pre = st.target_lane.copy()
+    tgt_pre = X.copy(st.target_lane)
     _follow_road(st, ctl)
 
     # ---- MOBIL (IDMVehicle.change_lane_policy + mobil), all firing HVs and both sides at once
@@ -734,61 +748,64 @@ def _act_inplace(st: SimState) -> None:
     fire = hv_act & ~changing & (hp.LANE_CHANGE_DELAY < st.timer)  # utils.do_every
     if fire.any():
         st.timer[fire] = 0.0
-        e = np.flatnonzero(fire)
+        e = xp.flatnonzero(fire)
         F = e.shape[0]
         lane_e = st.lane[e]
         cl, cr = lt.side_left[lane_e], lt.side_right[lane_e]
-        cli, cri = np.where(cl >= 0, cl, 0), np.where(cr >= 0, cr, 0)
-        fr_, re_ = ctx.neigh(np.concatenate([e, e, e]), np.concatenate([lane_e, cli, cri]))
+        cli, cri = xp.where(cl >= 0, cl, 0), xp.where(cr >= 0, cr, 0)
+        fr_, re_ = ctx.neigh(xp.concatenate([e, e, e]), xp.concatenate([lane_e, cli, cri]))
         (op, npl, npr), (of, nfl, nfr) = fr_.reshape(3, F), re_.reshape(3, F)
-        egos = np.concatenate([e, of, of, nfl, nfl, e, nfr, nfr, e])
-        fronts = np.concatenate([op, e, op, npl, e, npl, npr, e, npr])
+        egos = xp.concatenate([e, of, of, nfl, nfl, e, nfr, nfr, e])
+        fronts = xp.concatenate([op, e, op, npl, e, npl, npr, e, npr])
         acc = _idm(st, ctx, egos, fronts).reshape(9, F)
         self_a, of_a, of_pred_a = acc[0], acc[1], acc[2]
-        moving = np.abs(st.speed[e]) >= 1
+        moving = xp.abs(st.speed[e]) >= 1
         new_t = st.target_lane[e]
         for c, (nf_a, nf_pred_a, self_pred_a) in ((cl, acc[3:6]), (cr, acc[6:9])):
             ok = (c >= 0) & moving & reachable(lt, c, st.x[e], st.y[e])
             ok &= ~(nf_pred_a < -hp.LANE_CHANGE_MAX_BRAKING_IMPOSED)
             jerk = self_pred_a - self_a + hp.POLITENESS * (nf_pred_a - nf_a + of_pred_a - of_a)
             ok &= ~(jerk < hp.LANE_CHANGE_MIN_ACC_GAIN)
-            new_t = np.where(ok, c, new_t)  # left then right: right wins if both pass
+            new_t = xp.where(ok, c, new_t)  # left then right: right wins if both pass
         st.target_lane[e] = new_t
 
     # ---- abort rule, sequential in row order: a lane change on the same road is aborted if
     # another (controlled) vehicle, not on that lane, targets it and is 0 < d < d* ahead.
     # Vehicles earlier in the row order have acted this frame (their new target counts), later
-    # ones still show the target they had before this frame's Road.act().
+    # ones still show the target they had before this frame's Road.act(). Blocks never interact,
+    # so the rows are taken in block-local order, every block at once.
     abort = changing & (lt.road[st.lane] == lt.road[st.target_lane])
     if abort.any():
-        idx = np.arange(N)
-        blk = idx // st.n_per
-        for j in np.flatnonzero(abort):
-            tj = st.target_lane[j]
-            seen = np.where(idx < j, st.target_lane, tgt_pre)
-            cand = st.present & (blk == blk[j]) & (idx != j) & (st.lane != tj) & (seen == tj)
-            if not cand.any():
-                continue
-            v = np.flatnonzero(cand)
-            x0 = lt.x0[st.lane[j]]
-            d = (st.x[v] - x0) - (st.x[j] - x0)
-            d_star = _desired_gap(st, ctx, np.full(v.shape, j), v)
-            if ((0 < d) & (d < d_star)).any():
-                st.target_lane[j] = st.lane[j]
+        npb = st.n_per
+        rows = xp.flatnonzero(abort)
+        local = rows % npb
+        cols = xp.arange(npb)[None, :]
+        for r in X.to_list(xp.unique(local)):
+            J = rows[local == r]
+            V = (J // npb * npb)[:, None] + cols  # [nJ, n_per]: the rows of J's block
+            tj = st.target_lane[J][:, None]
+            seen = xp.where(V < J[:, None], st.target_lane[V], tgt_pre[V])
+            cand = st.present[V] & (V != J[:, None]) & (st.lane[V] != tj) & (seen == tj)
+            x0 = lt.x0[st.lane[J]][:, None]
+            d = (st.x[V] - x0) - (st.x[J][:, None] - x0)
+            d_star = _desired_gap(st, ctx, xp.broadcast_to(J[:, None], V.shape), V)
+            hit = (cand & (0 < d) & (d < d_star)).any(axis=1)
+            if hit.any():
+                st.target_lane[J[hit]] = st.lane[J[hit]]
 
     # ---- low-level control
-    rows = np.flatnonzero(ctl)
+    rows = xp.flatnonzero(ctl)
     st.steering[rows] = _steering(st, rows)
     cav = rows[~is_hv[rows]]
     st.acceleration[cav] = KP_A * (st.target_speed[cav] - st.speed[cav])
-    h = np.flatnonzero(hv_act)
-    if h.size:
+    h = xp.flatnonzero(hv_act)
+    if h.shape[0]:
         lh, th = st.lane[h], st.target_lane[h]
-        hh = np.concatenate([h, h])
-        front, _ = ctx.neigh(hh, np.concatenate([lh, th]), rear=False)
+        hh = xp.concatenate([h, h])
+        front, _ = ctx.neigh(hh, xp.concatenate([lh, th]), rear=False)
         acc = _idm(st, ctx, hh, front).reshape(2, -1)
-        acc = np.where(lh != th, np.minimum(acc[0], acc[1]), acc[0])
-        st.acceleration[h] = np.clip(acc, -hp.ACC_MAX, hp.ACC_MAX)
+        acc = xp.where(lh != th, xp.minimum(acc[0], acc[1]), acc[0])
+        st.acceleration[h] = xp.clip(acc, -hp.ACC_MAX, hp.ACC_MAX)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -797,14 +814,15 @@ def _act_inplace(st: SimState) -> None:
 
 def _polygons(x, y, heading, length, width) -> np.ndarray:
     """``RoadObject.polygon()`` without the closing point: [P, 4, 2]."""
+    xp = ns(x)
     hl, hw = (length / 2)[:, None], (width / 2)[:, None]
-    px = np.concatenate([-hl, -hl, hl, hl], axis=1)
-    py = np.concatenate([-hw, hw, hw, -hw], axis=1)
-    c, s = np.cos(heading)[:, None], np.sin(heading)[:, None]
-    return np.stack([c * px - s * py + x[:, None], s * px + c * py + y[:, None]], axis=2)
+    px = xp.concatenate([-hl, -hl, hl, hl], axis=1)
+    py = xp.concatenate([-hw, hw, hw, -hw], axis=1)
+    c, s = xp.cos(heading)[:, None], xp.sin(heading)[:, None]
+    return xp.stack([c * px - s * py + x[:, None], s * px + c * py + y[:, None]], axis=2)
 
 
-_EDGE_END = np.array([1, 2, 3, 0, 5, 6, 7, 4])  # p2 of each edge, a's 4 corners then b's
+_EDGE_END = [1, 2, 3, 0, 5, 6, 7, 4]  # p2 of each edge, a's 4 corners then b's
 
 
 def _sat(pa: np.ndarray, pb: np.ndarray, da: np.ndarray, db: np.ndarray):
@@ -813,29 +831,30 @@ def _sat(pa: np.ndarray, pb: np.ndarray, da: np.ndarray, db: np.ndarray):
     the translation along the axis of least |distance| (first minimum), pointing from b to a.
 
     Returns (intersecting [P], will_intersect [P], translation [P, 2])."""
+    xp = ns(pa)
     P = pa.shape[0]
-    pts = np.concatenate([pa, pb], axis=1)  # [P, 8, 2]: a's corners then b's
+    pts = xp.concatenate([pa, pb], axis=1)  # [P, 8, 2]: a's corners then b's
     e = pts[:, _EDGE_END] - pts  # edges p1 -> p2, a then b
-    normal = np.stack([-e[..., 1], e[..., 0]], axis=2)  # [P, 8, 2]
-    normal /= np.sqrt((normal * normal).sum(axis=2, keepdims=True))
-    proj = (normal @ pts.transpose(0, 2, 1)).reshape(P, 8, 2, 4)  # [P, axis, polygon, corner]
-    mn, mx = proj.min(axis=3), proj.max(axis=3)
+    normal = xp.stack([-e[..., 1], e[..., 0]], axis=2)  # [P, 8, 2]
+    normal /= xp.sqrt((normal * normal).sum(axis=2, keepdims=True))
+    proj = (normal @ pts.swapaxes(1, 2)).reshape(P, 8, 2, 4)  # [P, axis, polygon, corner]
+    mn, mx = xp.amin(proj, axis=3), xp.amax(proj, axis=3)
     min_a, max_a, min_b, max_b = mn[..., 0], mx[..., 0], mn[..., 1], mx[..., 1]
-    static = np.where(min_a < min_b, min_b - max_a, min_a - max_b)
+    static = xp.where(min_a < min_b, min_b - max_a, min_a - max_b)
     intersecting = (static <= 0).all(axis=1)
     vp = normal @ (da - db)[:, :, None]  # [P, 8, 1]
     vp = vp[..., 0]
     neg = vp < 0
-    min_a2 = np.where(neg, min_a + vp, min_a)
-    max_a2 = np.where(neg, max_a, max_a + vp)
-    dist = np.where(min_a2 < min_b, min_b - max_a2, min_a2 - max_b)
+    min_a2 = xp.where(neg, min_a + vp, min_a)
+    max_a2 = xp.where(neg, max_a, max_a + vp)
+    dist = xp.where(min_a2 < min_b, min_b - max_a2, min_a2 - max_b)
     will = (dist <= 0).all(axis=1)
-    ar = np.arange(P)
-    k = np.argmin(np.abs(dist), axis=1)
+    ar = xp.arange(P)
+    k = xp.argmin(xp.abs(dist), axis=1)
     nk = normal[ar, k]
     dc = (pa.sum(axis=1) - pb.sum(axis=1)) * 0.25  # centre difference (sign only)
-    sign = np.where((dc * nk).sum(axis=1) > 0, 1.0, -1.0)
-    translation = (np.abs(dist[ar, k]) * sign)[:, None] * nk
+    sign = xp.where((dc * nk).sum(axis=1) > 0, 1.0, -1.0)
+    translation = (xp.abs(dist[ar, k]) * sign)[:, None] * nk
     return intersecting, will, translation
 
 
@@ -844,93 +863,99 @@ def _pairs(B: int, N: int, M_obj: int):
     """Collision pairs in ``Road.step`` order within each block: for each i, (i, j > i) then
     (i, object). Objects are indexed after all B * N vehicles."""
     a, b = [], []
-    for blk in range(B):
-        o = blk * N
-        for i in range(N):
-            a += [o + i] * (N - 1 - i + M_obj)
-            b += list(range(o + i + 1, o + N)) + list(range(B * N, B * N + M_obj))
-    return np.array(a, dtype=np.int64), np.array(b, dtype=np.int64)
+    for i in range(N):  # one block, local indices (objects as N + m)
+        a += [i] * (N - 1 - i + M_obj)
+        b += list(range(i + 1, N)) + list(range(N, N + M_obj))
+    a, b = np.array(a, dtype=np.int64), np.array(b, dtype=np.int64)
+    off = (np.arange(B, dtype=np.int64) * N)[:, None]
+    ga = (a[None, :] + off).reshape(-1)
+    gb = np.where(b[None, :] < N, b[None, :] + off, B * N + (b[None, :] - N)).reshape(-1)
+    return ga, gb
 
 
 def _step_inplace(st: SimState, dt: float) -> None:
     if st.n == 0:
         return
+    xp = st.xp
     pres = st.present
-    st.timer = np.where(pres & (st.kind == HV), st.timer + dt, st.timer)  # IDMVehicle.step
+    st.timer = xp.where(pres & (st.kind == HV), st.timer + dt, st.timer)  # IDMVehicle.step
     # Vehicle.clip_actions: a crashed vehicle brakes to a stop, straight.
     crashed = st.crashed
-    steer = np.where(crashed, 0.0, st.steering)
+    steer = xp.where(crashed, 0.0, st.steering)
     v = st.speed
-    acc = np.where(crashed, -1.0 * v, st.acceleration)
-    acc = np.where(v > MAX_SPEED, np.minimum(acc, 1.0 * (MAX_SPEED - v)),
-                   np.where(v < MIN_SPEED, np.maximum(acc, 1.0 * (MIN_SPEED - v)), acc))
-    st.steering = np.where(pres, steer, st.steering)
-    st.acceleration = np.where(pres, acc, st.acceleration)
+    acc = xp.where(crashed, -1.0 * v, st.acceleration)
+    acc = xp.where(v > MAX_SPEED, xp.minimum(acc, 1.0 * (MAX_SPEED - v)),
+                   xp.where(v < MIN_SPEED, xp.maximum(acc, 1.0 * (MIN_SPEED - v)), acc))
+    st.steering = xp.where(pres, steer, st.steering)
+    st.acceleration = xp.where(pres, acc, st.acceleration)
     # Vehicle.step: kinematic bicycle, then the pending impact.
-    beta = np.arctan(1 / 2 * np.tan(steer))
+    beta = xp.arctan(1 / 2 * xp.tan(steer))
     hb = st.heading + beta
-    nx = st.x + v * np.cos(hb) * dt
-    ny = st.y + v * np.sin(hb) * dt
+    nx = st.x + v * xp.cos(hb) * dt
+    ny = st.y + v * xp.sin(hb) * dt
     imp = pres & st.has_impact
     if imp.any():
-        nx = np.where(imp, nx + st.impact[:, 0], nx)
-        ny = np.where(imp, ny + st.impact[:, 1], ny)
+        nx = xp.where(imp, nx + st.impact[:, 0], nx)
+        ny = xp.where(imp, ny + st.impact[:, 1], ny)
         st.crashed = crashed | imp
         st.has_impact = st.has_impact & ~imp
-    nh = st.heading + v * np.sin(beta) / (st.length / 2) * dt
-    st.x = np.where(pres, nx, st.x)
-    st.y = np.where(pres, ny, st.y)
-    st.heading = np.where(pres, nh, st.heading)
-    st.speed = np.where(pres, v + acc * dt, v)
+    nh = st.heading + v * xp.sin(beta) / (st.length / 2) * dt
+    st.x = xp.where(pres, nx, st.x)
+    st.y = xp.where(pres, ny, st.y)
+    st.heading = xp.where(pres, nh, st.heading)
+    st.speed = xp.where(pres, v + acc * dt, v)
     # on_state_update
-    st.lane = np.where(pres, closest_lane(st.lanes, st.x, st.y, st.heading), st.lane)
+    st.lane = xp.where(pres, closest_lane(st.lanes, st.x, st.y, st.heading), st.lane)
     _collisions(st, dt)
 
 
 def _collisions(st: SimState, dt: float) -> None:
     """``Road.step``'s pairwise ``handle_collisions``: vehicles i < j, then each vehicle with
     the obstacle; spherical pre-check with the first object's speed, then separating axes."""
+    xp = st.xp
     B, N, Mo = st.nb, st.n_per, st.obj_x.shape[0]
-    ia, ib = _pairs(B, N, Mo)
-    if ia.size == 0:
+    ia, ib = _cached(xp, _pairs, B, N, Mo)
+    if ia.shape[0] == 0:
         return
-    ox = np.concatenate([st.x, st.obj_x])
-    oy = np.concatenate([st.y, st.obj_y])
-    ol = np.concatenate([st.length, st.obj_length])
-    ow = np.concatenate([st.width, st.obj_width])
-    opres = np.concatenate([st.present, np.ones(Mo, dtype=bool)])
-    half_diag = np.sqrt(ol ** 2 + ow ** 2) / 2
+    ox = xp.concatenate([st.x, st.obj_x])
+    oy = xp.concatenate([st.y, st.obj_y])
+    ol = xp.concatenate([st.length, st.obj_length])
+    ow = xp.concatenate([st.width, st.obj_width])
+    opres = xp.concatenate([st.present, xp.ones(Mo, dtype=bool)])
+    half_diag = xp.sqrt(ol ** 2 + ow ** 2) / 2
     dx, dy = ox[ib] - ox[ia], oy[ib] - oy[ia]
     # RoadObject._is_colliding: norm > (diag_a + diag_b) / 2 + speed_a * dt -> no collision
     reach = (half_diag[ia] * 2 + half_diag[ib] * 2) / 2 + st.speed[ia] * dt
-    near = opres[ia] & opres[ib] & ~(np.sqrt(dx * dx + dy * dy) > reach)
+    near = opres[ia] & opres[ib] & ~(xp.sqrt(dx * dx + dy * dy) > reach)
     if not near.any():
         return
     a, b = ia[near], ib[near]
-    used = np.unique(np.concatenate([a, b]))
-    oh = np.concatenate([st.heading, st.obj_heading])
-    ov = np.concatenate([st.speed, np.zeros(Mo)])
-    poly = np.zeros((ox.shape[0], 4, 2))
+    used = xp.unique(xp.concatenate([a, b]))
+    oh = xp.concatenate([st.heading, st.obj_heading])
+    ov = xp.concatenate([st.speed, xp.zeros(Mo)])
+    poly = xp.zeros((ox.shape[0], 4, 2))
     poly[used] = _polygons(ox[used], oy[used], oh[used], ol[used], ow[used])
-    disp = np.zeros((ox.shape[0], 2))
-    disp[used, 0] = ov[used] * np.cos(oh[used]) * dt
-    disp[used, 1] = ov[used] * np.sin(oh[used]) * dt
+    disp = xp.zeros((ox.shape[0], 2))
+    disp[used, 0] = ov[used] * xp.cos(oh[used]) * dt
+    disp[used, 1] = ov[used] * xp.sin(oh[used]) * dt
     inter, will, trans = _sat(poly[a], poly[b], disp[a], disp[b])
+    if not will.any():
+        return
     # handle_collisions in pair order: impacts are assigned (the last pair wins), crashes OR-ed.
     BN = B * N
-    for k in np.flatnonzero(will):
-        i, j = a[k], b[k]
-        if j >= BN:  # the other is an Obstacle: the vehicle takes the whole transition
-            st.impact[i] = trans[k]
-            st.has_impact[i] = True
-        else:
-            st.impact[i] = trans[k] / 2
-            st.impact[j] = -trans[k] / 2
-            st.has_impact[i] = st.has_impact[j] = True
-        if inter[k]:
-            st.crashed[i] = True
-            if j < BN:
-                st.crashed[j] = True
+    k = xp.flatnonzero(will)
+    i, j, tr, hit = a[k], b[k], trans[k], inter[k]
+    veh = j < BN  # the other is a vehicle (else the Obstacle: the vehicle takes it all)
+    jv = j[veh]
+    tgt = xp.concatenate([i, jv])
+    val = xp.concatenate([xp.where(veh[:, None], tr / 2, tr), -tr[veh] / 2])
+    order = xp.concatenate([k, k[veh]])
+    last = X.scatter_max(BN, tgt, order, -1)
+    sel = order == last[tgt]
+    st.impact[tgt[sel]] = val[sel]
+    st.has_impact[tgt] = True
+    st.crashed[i[hit]] = True
+    st.crashed[j[hit & veh]] = True
 
 
 # ---------------------------------------------------------------------------------------------
@@ -941,17 +966,19 @@ def neighbours(state: SimState, rows, lanes) -> tuple[np.ndarray, np.ndarray]:
     """``Road.neighbour_vehicles(vehicle, lane)`` for each (row, lane) pair: (front, rear) as
     indices into the vehicles then the obstacles (``>= state.n`` is an obstacle), -1 = None."""
     ctx = _Ctx(state)
-    rows, lanes = np.broadcast_arrays(np.atleast_1d(np.asarray(rows, dtype=np.int64)),
-                                      np.atleast_1d(np.asarray(lanes, dtype=np.int64)))
-    return ctx.neigh(rows.copy(), lanes.copy())
+    xp = ctx.xp
+    rows, lanes = xp.broadcast_arrays(xp.atleast_1d(xp.asarray(rows, dtype=np.int64)),
+                                      xp.atleast_1d(xp.asarray(lanes, dtype=np.int64)))
+    return ctx.neigh(X.copy(rows), X.copy(lanes))
 
 
 def idm_acceleration(state: SimState, ego, front) -> np.ndarray:
     """``IDMVehicle.acceleration(ego_vehicle=ego, front_vehicle=front)`` (HV parameters, ego's
     lane speed limit, not clipped to ACC_MAX); -1 = None, indices >= n are obstacles."""
     ctx = _Ctx(state)
-    ego, front = np.broadcast_arrays(np.atleast_1d(np.asarray(ego, dtype=np.int64)),
-                                     np.atleast_1d(np.asarray(front, dtype=np.int64)))
+    xp = ctx.xp
+    ego, front = xp.broadcast_arrays(xp.atleast_1d(xp.asarray(ego, dtype=np.int64)),
+                                     xp.atleast_1d(xp.asarray(front, dtype=np.int64)))
     return _idm(state, ctx, ego, front)
 
 
@@ -961,13 +988,14 @@ def mobil(state: SimState, rows, lanes) -> np.ndarray:
     st = state
     hp = st.hv
     ctx = _Ctx(st)
-    e, c = np.broadcast_arrays(np.atleast_1d(np.asarray(rows, dtype=np.int64)),
-                               np.atleast_1d(np.asarray(lanes, dtype=np.int64)))
+    xp = ctx.xp
+    e, c = xp.broadcast_arrays(xp.atleast_1d(xp.asarray(rows, dtype=np.int64)),
+                               xp.atleast_1d(xp.asarray(lanes, dtype=np.int64)))
     F = e.shape[0]
-    fr_, re_ = ctx.neigh(np.concatenate([e, e]), np.concatenate([st.lane[e], c]))
+    fr_, re_ = ctx.neigh(xp.concatenate([e, e]), xp.concatenate([st.lane[e], c]))
     (op, np_), (of, nf) = fr_.reshape(2, F), re_.reshape(2, F)
-    acc = _idm(st, ctx, np.concatenate([e, of, of, nf, nf, e]),
-               np.concatenate([op, e, op, np_, e, np_])).reshape(6, F)
+    acc = _idm(st, ctx, xp.concatenate([e, of, of, nf, nf, e]),
+               xp.concatenate([op, e, op, np_, e, np_])).reshape(6, F)
     self_a, of_a, of_pred_a, nf_a, nf_pred_a, self_pred_a = acc
     ok = ~(nf_pred_a < -hp.LANE_CHANGE_MAX_BRAKING_IMPOSED)
     jerk = self_pred_a - self_a + hp.POLITENESS * (nf_pred_a - nf_a + of_pred_a - of_a)
@@ -989,17 +1017,24 @@ def step_frame(state: SimState, dt: float | None = None) -> SimState:
     return st
 
 
-def _step_decision_inplace(st: SimState, actions) -> None:
+def _step_decision_inplace(st: SimState, actions, on_frame=None, before_exit=None) -> None:
+    """One decision in place. ``on_frame(st)`` runs after each frame and ``before_exit(st)``
+    after the last one, before vehicles past the road's end leave (where ``MergeEnv.step``
+    tracks its metrics and computes the rewards)."""
     _apply_actions_inplace(st, actions)
     for _ in range(st.frames):
         _act_inplace(st)
         _step_inplace(st, st.dt)
         st.t += st.dt
+        if on_frame is not None:
+            on_frame(st)
     st.step += 1
+    if before_exit is not None:
+        before_exit(st)
     if st.remove_exited:
         st.present &= ~(st.x > st.lanes.road_end)
     # MergeEnv._alive: a slot whose CAV crashed or left stops acting.
-    st.agent_vehicle = np.where(st.alive_agents(), st.agent_vehicle, -1)
+    st.agent_vehicle = st.xp.where(st.alive_agents(), st.agent_vehicle, -1)
 
 
 def step_decision(state: SimState, actions) -> SimState:

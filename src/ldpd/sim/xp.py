@@ -69,14 +69,15 @@ class TorchNS:
         """``a`` as a tensor of this namespace (no copy when it already is one)."""
         if isinstance(a, torch.Tensor):
             return a if dtype is None else a.to(self.dt(dtype))
+        if isinstance(a, (list, tuple)):
+            a = np.asarray(a)
         if dtype is None:
             if isinstance(a, (bool, np.bool_)) or (isinstance(a, np.ndarray) and a.dtype == bool):
                 dtype = bool
             elif isinstance(a, (int, np.integer)) or (isinstance(a, np.ndarray)
                                                       and np.issubdtype(a.dtype, np.integer)):
                 dtype = np.int64
-        return torch.as_tensor(np.asarray(a) if isinstance(a, (list, tuple)) else a,
-                               dtype=self.dt(dtype), device=self.device)
+        return torch.as_tensor(a, dtype=self.dt(dtype), device=self.device)
 
     asarray = t
 

@@ -1,7 +1,8 @@
 """Policy distillation (paper eq. actor_loss): L = J(theta) + lambda * E_s KL(pi_T || pi_theta).
 
-The teacher writes ``("agents", "teacher_probs")`` (masked by the action mask, renormalised,
-with an epsilon floor on the available actions) and ``("agents", "teacher_valid")``; the KL is
+The teacher writes ``("agents", "teacher_probs")`` (``ldpd.teacher.teacher.teacher_probs``:
+1 - eps (k - 1) on its action, eps on the k - 1 other available actions, 0 on masked ones) and
+``("agents", "teacher_valid")``; the KL is
 averaged over slots that are alive and have a valid teacher answer. lambda decays linearly from
 ``lambda0`` to zero over the teaching phase, after which the students learn alone.
 """
@@ -38,15 +39,6 @@ def kl_to_teacher(actor, td: TensorDictBase) -> torch.Tensor | None:
     logp = torch.log_softmax(dist.logits, dim=-1)
     kl = kl_divergence(td.get(TEACHER_PROBS), logp)
     return kl[valid].mean()
-
-
-def teacher_distribution(action: torch.Tensor, mask: torch.Tensor, epsilon: float) -> torch.Tensor:
-    """One-hot on the teacher's action, smoothed by ``epsilon`` over the other available actions
-    and renormalised; exactly zero on masked actions (so the KL stays finite)."""
-    n = mask.shape[-1]
-    onehot = torch.nn.functional.one_hot(action.clamp_min(0), n).to(torch.float32)
-    probs = torch.where(mask, onehot + epsilon, torch.zeros_like(onehot))
-    return probs / probs.sum(-1, keepdim=True).clamp_min(1e-12)
 
 
 def kl_weight(episode: int, lambda0: float, teaching_episodes: int) -> float:

@@ -92,6 +92,11 @@ class TeacherConfig:
     episodes: int = 2000  # teaching phase (paper: the first 2 000 of 20 000)
     lambda0: float = 10.0
     execute: str = "teacher"  # whose action drives the env while teaching
+    # Gradient steps per batch while teaching (epochs x minibatches). The paper's Algorithm 2
+    # updates the students inside the time-step loop of the teaching phase; one update per
+    # 100-step batch is far too few to imitate the teacher before the first evaluations.
+    update_epochs: int = 4
+    update_minibatches: int = 4
     epsilon: float = 0.01
     timeout_s: float = 10.0
     num_retries: int = 1
@@ -170,6 +175,8 @@ def check(cfg: Any) -> None:
                 "algo.kfac.Tf", "train.episodes", "train.steps_per_batch", "train.eval_every",
                 "train.eval_episodes", "env.num_envs", "threads"):
         _positive(cfg, key)
+    for key in ("teacher.update_epochs", "teacher.update_minibatches"):
+        _positive(cfg, key)
     for key in ("algo.entropy_coeff", "algo.critic_coeff", "teacher.episodes",
                 "teacher.lambda0", "teacher.epsilon", "record.train_every"):
         _positive(cfg, key, allow_zero=True)
@@ -194,7 +201,7 @@ def check(cfg: Any) -> None:
             f"train.progress={cfg.train.progress!r}: allowed values are auto, bar, log, none")
     if not list(cfg.eval.seeds):
         raise ExperimentConfigError("eval.seeds=[]: at least one evaluation seed is needed")
-    if cfg.env.backend != "highway":
+    if cfg.env.backend not in ("highway", "batched"):
         raise ExperimentConfigError(f"env.backend={cfg.env.backend!r}: allowed values are highway")
     # The environment's own keys and values (scenario, density and env.overrides).
     validate_config(env_overrides(cfg))

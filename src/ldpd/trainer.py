@@ -275,7 +275,12 @@ class Trainer:
                                 zip(finished.get("reward").reshape(-1),
                                     finished.get("success").reshape(-1))]
                 self.recent = self.recent[-50:]
-                last_logs = self.algo.update(batch, kl_weight=w)
+                steps = {}
+                if w > 0:  # teaching: more gradient steps per batch (see TeacherConfig)
+                    steps = {"epochs": max(int(cfg.algo.epochs), int(cfg.teacher.update_epochs)),
+                             "minibatches": max(int(cfg.algo.minibatches),
+                                                int(cfg.teacher.update_minibatches))}
+                last_logs = self.algo.update(batch, kl_weight=w, **steps)
                 self._set_teaching()
                 last_logs["kl_weight"] = w
                 collector.update_policy_weights_()

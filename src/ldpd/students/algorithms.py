@@ -84,7 +84,8 @@ class Algorithm:
             opt.step()
 
     # -- shared -------------------------------------------------------------------------------
-    def update(self, batch: TensorDictBase, kl_weight: float = 0.0) -> dict[str, float]:
+    def update(self, batch: TensorDictBase, kl_weight: float = 0.0, epochs: int | None = None,
+               minibatches: int | None = None) -> dict[str, float]:
         batch = prepare_batch(batch, self.cfg.reward_scale)
         with torch.no_grad():
             self.gae(batch)
@@ -98,9 +99,9 @@ class Algorithm:
         flat = batch.reshape(-1)
         old_logp = flat.get(ACTOR_KEYS["log_prob"])
         logs: dict[str, list[float]] = {}
-        for _ in range(self.cfg.epochs):
+        for _ in range(epochs or self.cfg.epochs):
             perm = torch.randperm(flat.shape[0])
-            for idx in perm.chunk(self.cfg.minibatches):
+            for idx in perm.chunk(minibatches or self.cfg.minibatches):
                 mb = flat[idx]
                 out = self.loss_module(mb)
                 loss = out["loss_objective"] + out["loss_critic"]

@@ -105,7 +105,7 @@ class TeacherTransform(Transform):
 
 # Keys of the experiment's teacher config that belong to the training schedule, not to the
 # Teacher itself.
-SCHEDULE_KEYS = ("kind", "episodes", "lambda0", "execute")
+SCHEDULE_KEYS = ("kind", "episodes", "lambda0", "execute", "update_epochs", "update_minibatches")
 
 
 def make_teacher(teacher_cfg):

@@ -81,7 +81,7 @@ def main(argv=None) -> None:
 
     # Under `python -m` this file is __main__; sections register in the importable module.
     registry = importlib.import_module("ldpd.bench")
-    for mod in ("ldpd.students.bench",):
+    for mod in ("ldpd.students.bench", "ldpd.sim.bench"):
         importlib.import_module(mod)
     SECTIONS = registry.SECTIONS  # noqa: N806
     p = argparse.ArgumentParser(prog="ldpd.bench")

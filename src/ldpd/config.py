@@ -202,7 +202,8 @@ def check(cfg: Any) -> None:
     if not list(cfg.eval.seeds):
         raise ExperimentConfigError("eval.seeds=[]: at least one evaluation seed is needed")
     if cfg.env.backend not in ("highway", "batched"):
-        raise ExperimentConfigError(f"env.backend={cfg.env.backend!r}: allowed values are highway")
+        raise ExperimentConfigError(
+            f"env.backend={cfg.env.backend!r}: allowed values are highway, batched")
     # The environment's own keys and values (scenario, density and env.overrides).
     validate_config(env_overrides(cfg))
 

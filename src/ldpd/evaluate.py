@@ -86,7 +86,7 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             cfg.density = trained["density"]
         cfg.algo = OmegaConf.merge(cfg.algo, trained["algo"])
         check(cfg)
-        env = build_env(cfg, 1, int(cfg.seed))
+        env = build_env(cfg, 1, int(cfg.seed), backend="highway")
         algo = build_students(cfg, env)
         algo.actor.load_state_dict(state["algo"]["actor"])
         act = student_act(algo.actor, bool(cfg.eval.deterministic))
@@ -102,7 +102,7 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         elif cfg.driver == "llm":
             cfg.teacher.kind = "llm"
         check(cfg)
-        env = build_env(cfg, 1, int(cfg.seed))
+        env = build_env(cfg, 1, int(cfg.seed), backend="highway")
         teacher = None
         if cfg.driver == "random":
             act = random_act(int(cfg.seed))

@@ -40,13 +40,18 @@ def seed_everything(seed: int, threads: int = 1) -> None:
     torch.set_num_threads(int(threads))
 
 
-def build_env(cfg, num_envs: int, seed: int, teacher_cfg=None, record: dict | None = None):
+def build_env(cfg, num_envs: int, seed: int, teacher_cfg=None, record: dict | None = None,
+              backend: str | None = None):
     from ldpd.envs import make_env
 
     over = env_overrides(cfg)
+    backend = backend or cfg.env.backend
+    if backend == "batched" and (teacher_cfg is not None or cfg.safety_check):
+        raise ValueError("teacher / safety_check run on env.backend=highway only for now "
+                         "(the batched backend has no per-env scene hook in the teacher yet)")
     # The teacher reads every env's full scene: keep the envs in this process then.
     parallel = bool(cfg.env.parallel) and teacher_cfg is None and not cfg.safety_check
-    env = make_env(num_envs=num_envs, seed=seed, parallel=parallel, backend=cfg.env.backend,
+    env = make_env(num_envs=num_envs, seed=seed, parallel=parallel, backend=backend,
                    record=record, **over)
     if teacher_cfg is not None:
         from ldpd.teacher.transform import attach_teacher
@@ -134,7 +139,8 @@ class Trainer:
         self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), self.teacher_cfg,
                              record=record)
         self.algo = build_students(cfg, self.env)
-        self.eval_env = build_env(cfg, 1, int(cfg.seed) + 1)
+        # Evaluation is the paper's protocol on the highway-env backend, whatever trains.
+        self.eval_env = build_env(cfg, 1, int(cfg.seed) + 1, backend="highway")
         self.episode = 0
         self.frames = 0
         self.wall_offset = 0.0

@@ -133,12 +133,16 @@ def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: 
     ``record={"run_dir", "train_every", "config"}`` records every ``train_every``-th episode of
     each env to MCAP from inside the env (``ldpd.record.transform``)."""
     backend = config_overrides.pop("backend", "highway")
-    if backend != "highway":
-        raise C.ConfigError(f"backend={backend!r}: allowed values are highway")
+    if backend not in ("highway", "batched"):
+        raise C.ConfigError(f"backend={backend!r}: allowed values are highway, batched")
     if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
         raise C.ConfigError(f"num_envs={num_envs!r}: expected a positive integer")
     config = {"scenario": scenario, "density": density, **config_overrides}
     C.validate_config(config)  # fail here, in the caller's process, not inside a worker
+    if backend == "batched":  # one env object stepping num_envs episodes (ldpd.sim.batched)
+        from ldpd.sim.batched import BatchedMergeEnv
+
+        return BatchedMergeEnv(config, num_envs=num_envs, device=device, seed=seed)
 
     def creator(worker: int):
         def create():

@@ -65,18 +65,8 @@ CAV, HV = 0, 1
 LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
 N_ACTIONS = 5
 
-DEFAULT_HV_PARAMS = {
-    "ACC_MAX": 6.0,
-    "COMFORT_ACC_MAX": 3.0,
-    "COMFORT_ACC_MIN": -5.0,
-    "DISTANCE_WANTED": 10.0,
-    "TIME_WANTED": 1.5,
-    "DELTA": 4.0,
-    "POLITENESS": 0.0,
-    "LANE_CHANGE_MIN_ACC_GAIN": 0.1,
-    "LANE_CHANGE_MAX_BRAKING_IMPOSED": 9.0,
-    "LANE_CHANGE_DELAY": 1.0,
-}
+# the HVs' IDM + MOBIL parameters: one table, the env's
+from ldpd.envs.config import HV_PARAMS as DEFAULT_HV_PARAMS  # noqa: E402
 
 
 def not_zero(x: np.ndarray, eps: float = NOT_ZERO_EPS) -> np.ndarray:
@@ -135,7 +125,7 @@ class LaneTable:
     def n(self) -> int:
         return len(self.ids)
 
-    @property
+    @functools.cached_property
     def sine_rows(self) -> list:
         """Rows of the sine lanes (a python list: indexes numpy and torch alike)."""
         return [int(i) for i in np.flatnonzero(self.sine)]
@@ -178,7 +168,10 @@ class LaneTable:
         if lanes is None:
             s = x - self.x0[:, None]
             r = y - self.y0[:, None]
-            if self.has_sine:  # only the sine lanes' rows change (same values as a where)
+            if self.has_sine and x.shape[0] <= 256:  # small: one where over every lane
+                r = xp.where(self.sine[:, None], r - self.amp[:, None]
+                             * xp.sin(self.puls[:, None] * s + self.phase[:, None]), r)
+            elif self.has_sine:  # only the sine lanes' rows change (same values as the where)
                 k = self.h.sine_rows
                 r[k] = r[k] - self.amp[k][:, None] * xp.sin(self.puls[k][:, None] * s[k]
                                                           + self.phase[k][:, None])
@@ -197,6 +190,10 @@ class LaneTable:
         xp = self.xp
         if not self.has_sine:
             return xp.zeros(xp.shape(s))
+        if lanes is None and s.shape[-1] <= 256:
+            return xp.where(self.sine[:, None], xp.arctan(
+                self.amp[:, None] * self.puls[:, None] * xp.cos(self.puls[:, None] * s
+                                                                 + self.phase[:, None])), 0.0)
         if lanes is None:
             out = xp.zeros(xp.shape(s))
             k = self.h.sine_rows
@@ -529,7 +526,7 @@ def _cached(xp, fn, *args):
 
 class _Ctx:
     __slots__ = ("xp", "B", "N", "BN", "K", "ox", "ov", "oc", "os", "ovx", "ovy", "x0e", "free",
-                 "gap0", "S", "on")
+                 "gap0", "S", "on", "S3", "on3")
 
     def __init__(self, st: SimState):
         lt, hp = st.lanes, st.hv
@@ -547,6 +544,7 @@ class _Ctx:
               & (-LANE_VEHICLE_LENGTH <= S) & (S < lt.length[:, None] + LANE_VEHICLE_LENGTH))
         on[:, :self.BN] &= st.present
         self.S, self.on = S, on
+        self.S3 = self.on3 = None
         # IDM terms of each vehicle as an ego (its own lane's speed limit and coordinates).
         A = hp.COMFORT_ACC_MAX
         v0 = xp.clip(st.target_speed, 0, lt.speed_limit[st.lane])
@@ -566,23 +564,43 @@ class _Ctx:
             Sq, onq = self.S[lanes], self.on[lanes]
             notself = xp.arange(self.K)[None, :] != e[:, None]
         else:
-            cols = _cached(xp, _block_cols, self.B, self.N, self.K - self.N)[e // self.N]
-            Sq, onq = self.S[lanes[:, None], cols], self.on[lanes[:, None], cols]
-            notself = cols != e[:, None]
+            # Row gathers of per-block tables [L, B, K] (columns: the block's vehicles, then
+            # the shared objects) instead of element gathers of the flat ones.
+            if self.S3 is None:
+                self._blocked()
+            blk = e // self.N
+            cols = blk
+            Sq, onq = self.S3[lanes, blk], self.on3[lanes, blk]
+            notself = xp.arange(self.K)[None, :] != (e - blk * self.N)[:, None]
         se = self.S[lanes, e][:, None]
         cand = onq & notself
         fr = cand & (se <= Sq)
         fk = self.K - 1 - xp.argmin(X.flip_last(xp.where(fr, Sq, xp.inf)), axis=1)
         if cols is not None:
-            fk = cols[xp.arange(Q), fk]
+            fk = self._glob(cols, fk)
         front = xp.where(fr.any(axis=1), fk, -1)
         if not rear:
             return front, None
         rr = cand & (Sq < se)
         rk = xp.argmax(xp.where(rr, Sq, -xp.inf), axis=1)
         if cols is not None:
-            rk = cols[xp.arange(Q), rk]
+            rk = self._glob(cols, rk)
         return front, xp.where(rr.any(axis=1), rk, -1)
+
+    def _glob(self, blk, k):
+        """Block-local column k of block blk -> global object index."""
+        return self.xp.where(k < self.N, blk * self.N + k, self.BN + (k - self.N))
+
+    def _blocked(self):
+        xp, B, N, L = self.xp, self.B, self.N, self.S.shape[0]
+        Mo = self.K - N
+
+        def blocked(a):
+            veh = a[:, :self.BN].reshape(L, B, N)
+            obj = xp.broadcast_to(a[:, self.BN:][:, None, :], (L, B, Mo))
+            return xp.concatenate([veh, obj], axis=2)
+
+        self.S3, self.on3 = blocked(self.S), blocked(self.on)
 
 
 def _two_sqrt_ab(hp: HVParams) -> float:
@@ -873,6 +891,15 @@ def _pairs(B: int, N: int, M_obj: int):
     return ga, gb
 
 
+@functools.lru_cache(maxsize=64)
+def _upper(N: int, M_obj: int) -> np.ndarray:
+    """[N, N + M_obj] bool: the pairs (i, j > i) and (i, object) of ``Road.step``."""
+    out = np.zeros((N, N + M_obj), dtype=bool)
+    out[:, :N] = np.triu(np.ones((N, N), dtype=bool), 1)
+    out[:, N:] = True
+    return out
+
+
 def _step_inplace(st: SimState, dt: float) -> None:
     if st.n == 0:
         return
@@ -914,22 +941,61 @@ def _collisions(st: SimState, dt: float) -> None:
     the obstacle; spherical pre-check with the first object's speed, then separating axes."""
     xp = st.xp
     B, N, Mo = st.nb, st.n_per, st.obj_x.shape[0]
-    ia, ib = _cached(xp, _pairs, B, N, Mo)
-    if ia.shape[0] == 0:
+    if N == 0 or (N == 1 and Mo == 0):
         return
     ox = xp.concatenate([st.x, st.obj_x])
     oy = xp.concatenate([st.y, st.obj_y])
     ol = xp.concatenate([st.length, st.obj_length])
     ow = xp.concatenate([st.width, st.obj_width])
-    opres = xp.concatenate([st.present, xp.ones(Mo, dtype=bool)])
     half_diag = xp.sqrt(ol ** 2 + ow ** 2) / 2
-    dx, dy = ox[ib] - ox[ia], oy[ib] - oy[ia]
-    # RoadObject._is_colliding: norm > (diag_a + diag_b) / 2 + speed_a * dt -> no collision
-    reach = (half_diag[ia] * 2 + half_diag[ib] * 2) / 2 + st.speed[ia] * dt
-    near = opres[ia] & opres[ib] & ~(xp.sqrt(dx * dx + dy * dy) > reach)
+    BN = B * N
+
+    if B * N * (N + Mo) <= 4096:  # small (the Safety Checker's states): the cached pair list
+        ia, ib = _cached(xp, _pairs, B, N, Mo)
+        opres = xp.concatenate([st.present, xp.ones(Mo, dtype=bool)])
+        dx, dy = ox[ib] - ox[ia], oy[ib] - oy[ia]
+        reach = (half_diag[ia] * 2 + half_diag[ib] * 2) / 2 + st.speed[ia] * dt
+        near = opres[ia] & opres[ib] & ~(xp.sqrt(dx * dx + dy * dy) > reach)
+        if not near.any():
+            return
+        _resolve(st, ox, oy, ol, ow, ia[near], ib[near], dt)
+        return
+
+    def blocked(a, fill):  # [B, K]: the block's vehicles, then the shared objects
+        obj = xp.broadcast_to(a[BN:][None, :], (B, Mo)) if fill is None else xp.full((B, Mo), fill)
+        return xp.concatenate([a[:BN].reshape(B, N), obj], axis=1)
+
+    # Broad phase on [B, N, K] (i, then j > i among the vehicles, then the objects): row-major
+    # order of its nonzero entries is Road.step's pair order.
+    bx, by, bd = blocked(ox, None), blocked(oy, None), blocked(half_diag, None)
+    bp = blocked(st.present, True)
+    dx = bx[:, None, :] - bx[:, :N, None]
+    upper = _cached(xp, _upper, N, Mo)
+    # Pre-filter on |dx| against an upper bound of the reach (the norm is >= |dx|), then the
+    # exact test of RoadObject._is_colliding on the survivors:
+    # norm > (diag_a + diag_b) / 2 + speed_a * dt -> no collision
+    bound = float(half_diag.max()) * 2 + max(float(st.speed.max()), 0.0) * dt + 1.0
+    cand = upper & (xp.abs(dx) <= bound) & bp[:, :N, None] & bp[:, None, :]
+    flat = xp.flatnonzero(cand)
+    if flat.shape[0] == 0:
+        return
+    blk, rem = flat // (N * (N + Mo)), flat % (N * (N + Mo))
+    li, lj = rem // (N + Mo), rem % (N + Mo)
+    a = blk * N + li
+    b = xp.where(lj < N, blk * N + lj, BN + (lj - N))
+    ddx, ddy = ox[b] - ox[a], oy[b] - oy[a]
+    reach = (half_diag[a] * 2 + half_diag[b] * 2) / 2 + st.speed[a] * dt
+    near = ~(xp.sqrt(ddx * ddx + ddy * ddy) > reach)
     if not near.any():
         return
-    a, b = ia[near], ib[near]
+    _resolve(st, ox, oy, ol, ow, a[near], b[near], dt)
+
+
+def _resolve(st: SimState, ox, oy, ol, ow, a, b, dt: float) -> None:
+    """The narrow phase and impacts of the broad phase's pairs (a, b), in pair order."""
+    xp = st.xp
+    Mo = st.obj_x.shape[0]
+    BN = st.n
     used = xp.unique(xp.concatenate([a, b]))
     oh = xp.concatenate([st.heading, st.obj_heading])
     ov = xp.concatenate([st.speed, xp.zeros(Mo)])
@@ -942,7 +1008,6 @@ def _collisions(st: SimState, dt: float) -> None:
     if not will.any():
         return
     # handle_collisions in pair order: impacts are assigned (the last pair wins), crashes OR-ed.
-    BN = B * N
     k = xp.flatnonzero(will)
     i, j, tr, hit = a[k], b[k], trans[k], inter[k]
     veh = j < BN  # the other is a vehicle (else the Obstacle: the vehicle takes it all)

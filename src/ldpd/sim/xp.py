@@ -232,3 +232,23 @@ def to_numpy(a):
     if is_torch(a):
         return a.detach().cpu().numpy()
     return np.asarray(a)
+
+
+def eye_mask(xp, n: int, m: int):
+    """[n, m] bool, True at (i, i)."""
+    if xp is np:
+        return np.eye(n, m, dtype=bool)
+    return torch.eye(n, m, dtype=torch.bool, device=xp.device)
+
+
+def argsort_stable(a):
+    """Stable argsort along the last axis."""
+    if is_torch(a):
+        return torch.sort(a, dim=-1, stable=True).indices
+    return np.argsort(a, axis=-1, kind="stable")
+
+
+def take_along(a, idx):
+    if is_torch(a):
+        return torch.gather(a, -1, idx)
+    return np.take_along_axis(a, idx, axis=-1)

@@ -1,0 +1,566 @@
+"""A batched simulator backend: ``B`` ramp-merge episodes stepped at once by array operations.
+
+``BatchedMergeEnv(EnvBase)``, batch_size ``[B]``, has the keys and specs of
+:class:`ldpd.envs.torchrl_env.MergeTorchEnv` with a leading ``B``::
+
+    ("agents", "observation") float32 [B, A, K, F]   ("agents", "action") int64 [B, A]
+    ("agents", "action_mask") bool    [B, A, 5]      ("agents", "reward") float32 [B, A, 1]
+    ("agents", "alive")       bool    [B, A]         "state"              float32 [B, S, 8]
+    "done" / "terminated" / "truncated" bool [B, 1]  ("episode", name)    float32 [B, 1]
+
+The dynamics are :mod:`ldpd.sim.physics` itself (one implementation): the ``B`` episodes are the
+``B`` blocks of one :class:`~ldpd.sim.physics.SimState` (``nb = B``), each with a fixed number of
+vehicle rows (the density's max CAVs + max HVs) and a ``present`` mask. Rows of a block: the
+episode's CAVs (row i = agent slot i), then its HVs, in ``MergeEnv``'s spawn order, then unused
+rows (``present=False``, they take no part). The state's arrays are numpy arrays or torch tensors
+(``array_backend``: "numpy" on a CPU, where it is the faster, "torch" on a GPU), stepped by the
+same code through :mod:`ldpd.sim.xp`.
+
+Seeds: env seed ``s`` (``set_seed``), env index ``b``, that env's episode counter ``k`` ->
+``episode_seed = SeedSequence([s, b, k]).generate_state(1)[0] & 0x7FFFFFFF``, and the episode is
+spawned exactly as ``MergeEnv.reset(seed=episode_seed)`` spawns it (same draws in the same
+order, ``MergeEnv._allocate_slots`` itself): the same seed gives the same episode on both
+backends. A reset tensordict carrying ``"episode_seed"`` [B] (or [B, 1]) uses those instead.
+
+Resets are TorchRL's partial resets: ``done`` lives at the root, [B, 1]; the Collector and
+``rollout(break_when_any_done=False)`` call ``reset`` with a ``"_reset"`` [B, 1] mask and only
+those envs are re-spawned (the others keep their state).
+
+PET needs every frame's positions: each env records ``x`` and a lane code per frame (a
+``[B, 301, N]`` buffer) and ``ldpd.envs.metrics.merge_pet`` runs on CPU for an env when its
+episode ends (``pet=False`` skips it: ``avg_pet`` is then NaN).
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import Binary, Categorical, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from ldpd.envs import config as C
+from ldpd.envs.merge import N_ACTIONS, OBS_FEATURES, STATE_FEATURES, MergeEnv
+from ldpd.envs.metrics import ABSENT, ELSEWHERE, ON_CONFLICT_LANE, ON_MERGE_LANE, merge_pet
+from ldpd.envs.road import road_spec
+from ldpd.envs.scene import CAV, HV, Scene
+
+from . import physics as P
+from . import xp as X
+
+EPISODE_KEYS = ("reward", "success", "collision", "avg_speed", "avg_pet", "n_cav", "steps")
+LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(N_ACTIONS)
+ARRAY_BACKENDS = ("auto", "numpy", "torch")
+
+
+def episode_seed(seed: int, env_index, counter) -> np.ndarray:
+    """The counter-based episode seed of env ``env_index``'s ``counter``-th episode."""
+    b = np.atleast_1d(np.asarray(env_index, dtype=np.int64))
+    k = np.broadcast_to(np.asarray(counter, dtype=np.int64), b.shape)
+    return np.array([int(np.random.SeedSequence([int(seed), int(i), int(j)])
+                         .generate_state(1, np.uint32)[0]) & 0x7FFFFFFF
+                     for i, j in zip(b, k)], dtype=np.int64)
+
+
+def spawn(cfg: dict, spec, seed: int) -> dict:
+    """One episode's vehicles as ``MergeEnv.reset(seed=seed)`` creates them (same draws)."""
+    rng = np.random.default_rng(seed)
+    lo, hi = C.cav_range(cfg)
+    n_cav = int(rng.integers(lo, hi + 1))
+    lo, hi = C.hv_range(cfg)
+    n_hv = int(rng.integers(lo, hi + 1))
+    slots = MergeEnv._allocate_slots(SimpleNamespace(cfg=cfg, spec_road=spec), n_cav, n_hv, rng)
+    n = len(slots)
+    x, y, speed = np.zeros(n), np.zeros(n), np.zeros(n)
+    kind = np.zeros(n, dtype=np.int8)
+    for i, (k, lane_id, sx) in enumerate(slots):
+        lane = spec.lane(lane_id)
+        if lane.kind != "straight":
+            raise ValueError(f"spawn lane {lane_id!r} is not straight")
+        s = sx + rng.uniform(-cfg["spawn_noise"], cfg["spawn_noise"])
+        speed[i] = rng.uniform(*cfg["initial_speed"])
+        # StraightLane.position(s, 0) = start + s * (1, 0) + 0 * (-0, 1)
+        x[i], y[i] = lane.x0 + s, lane.y + 0.0
+        kind[i] = k
+    return {"n_cav": n_cav, "n_hv": n_hv, "x": x, "y": y, "speed": speed, "kind": kind}
+
+
+class BatchedMergeEnv(EnvBase):
+    batch_locked = True
+
+    def __init__(self, config: dict | None = None, num_envs: int = 1,
+                 device: str | torch.device = "cpu", seed: int | None = None,
+                 array_backend: str = "auto", pet: bool = True, dtype=None):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+            raise C.ConfigError(f"num_envs={num_envs!r}: expected a positive integer")
+        if array_backend not in ARRAY_BACKENDS:
+            raise C.ConfigError(f"array_backend={array_backend!r}: allowed values are "
+                                f"{', '.join(ARRAY_BACKENDS)}")
+        device = torch.device(device)
+        super().__init__(device=device, batch_size=torch.Size([num_envs]))
+        self.cfg = cfg = C.validate_config(config)
+        self.spec_road = spec = road_spec(cfg)
+        self.B = B = num_envs
+        self.n_agents = A = C.max_agents(cfg)
+        self.n_per = N = C.max_vehicles(cfg)
+        self.n_state = N
+        self.k_obs = K = int(cfg["obs_vehicles"])
+        if array_backend == "auto":
+            array_backend = "numpy" if device.type == "cpu" else "torch"
+        self.array_backend = array_backend
+        self.pet = bool(pet)
+        self.frames = cfg["simulation_frequency"] // cfg["policy_frequency"]
+        self.dt = 1.0 / cfg["simulation_frequency"]
+        self.horizon = int(round(cfg["duration"] * cfg["policy_frequency"]))
+        self.scenario, self.density = cfg["scenario"], cfg["density"]
+        lt = P.lane_table(spec)
+        self._ts = np.asarray(cfg["target_speeds"], dtype=float)
+        st = self._empty_state(lt)
+        self.st = st if array_backend == "numpy" else st.to(device, dtype)
+        self.xp = self.st.xp
+        xp = self.xp
+        s = cfg["obs_scale"]
+        self._scale = xp.asarray(np.array([1.0, s["x"], s["y"], s["v"], s["v"], 1.0, 1.0]))
+        self._sscale = xp.asarray(np.array([1.0, 1.0, s["x"], s["y"], s["v"], s["v"], 1.0, 1.0]))
+        # per-env bookkeeping
+        self.n_cav = xp.zeros(B, dtype=np.int64)
+        self.n_hv = xp.zeros(B, dtype=np.int64)
+        self.steps = xp.zeros(B, dtype=np.int64)
+        self.alive = xp.zeros((B, A), dtype=bool)
+        self.exited = xp.zeros((B, A), dtype=bool)
+        self.ep_reward = xp.zeros(B)
+        self.speed_sum = xp.zeros(B)
+        self.speed_n = xp.zeros(B, dtype=np.int64)
+        self.collision = xp.zeros(B, dtype=bool)
+        self.state_row = xp.full((B, N), -1, dtype=np.int64)
+        self.counter = np.zeros(B, dtype=np.int64)
+        self.last_seed = np.full(B, -1, dtype=np.int64)
+        T = self.horizon * self.frames + 1
+        self._tgrid = np.zeros(T)
+        for f in range(1, T):  # EpisodeStats' time: dt added frame by frame
+            self._tgrid[f] = self._tgrid[f - 1] + self.dt
+        if self.pet:
+            self.x_hist = xp.full((B, T, N), np.nan)
+            self.code_hist = xp.full((B, T, N), ABSENT, dtype=np.int8)
+        self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
+        self._make_specs()
+        self._reset_envs(np.arange(B), None)
+
+    # ------------------------------------------------------------------ specs
+    def _make_specs(self):
+        B, A, d = self.B, self.n_agents, self.device
+        K, F = self.k_obs, len(OBS_FEATURES)
+        self.observation_spec = Composite(
+            agents=Composite(
+                observation=Unbounded(shape=(B, A, K, F), dtype=torch.float32, device=d),
+                action_mask=Binary(n=N_ACTIONS, shape=(B, A, N_ACTIONS), dtype=torch.bool,
+                                   device=d),
+                alive=Categorical(n=2, shape=(B, A), dtype=torch.bool, device=d),
+                shape=(B, A), device=d),
+            state=Unbounded(shape=(B, self.n_state, len(STATE_FEATURES)), dtype=torch.float32,
+                            device=d),
+            episode=Composite({k: Unbounded(shape=(B, 1), dtype=torch.float32, device=d)
+                               for k in EPISODE_KEYS}, shape=(B,), device=d),
+            shape=(B,), device=d)
+        self.action_spec = Composite(
+            agents=Composite(action=Categorical(n=N_ACTIONS, shape=(B, A), dtype=torch.int64,
+                                                device=d), shape=(B, A), device=d),
+            shape=(B,), device=d)
+        self.reward_spec = Composite(
+            agents=Composite(reward=Unbounded(shape=(B, A, 1), dtype=torch.float32, device=d),
+                             shape=(B, A), device=d), shape=(B,), device=d)
+        self.done_spec = Composite(
+            {k: Categorical(n=2, shape=(B, 1), dtype=torch.bool, device=d)
+             for k in ("done", "terminated", "truncated")}, shape=(B,), device=d)
+
+    def _empty_state(self, lt) -> P.SimState:
+        B, N, A = self.B, self.n_per, self.n_agents
+        n = B * N
+        ox, oy = lt.obstacle
+        z = np.zeros(n)
+        return P.SimState(
+            lanes=lt, x=z.copy(), y=z.copy(), heading=z.copy(), speed=z.copy(),
+            length=np.full(n, float(self.cfg["vehicle_length"])),
+            width=np.full(n, float(self.cfg["vehicle_width"])),
+            kind=np.full(n, HV, dtype=np.int8), vid=np.tile(np.arange(N, dtype=np.int64), B),
+            lane=np.zeros(n, dtype=np.int64), target_lane=np.zeros(n, dtype=np.int64),
+            target_speed=z.copy(), speed_index=np.full(n, -1, dtype=np.int64),
+            crashed=np.zeros(n, dtype=bool), timer=z.copy(), present=np.zeros(n, dtype=bool),
+            impact=np.zeros((n, 2)), has_impact=np.zeros(n, dtype=bool), steering=z.copy(),
+            acceleration=z.copy(), agent_vehicle=np.full(B * A, -1, dtype=np.int64),
+            target_speeds=self._ts.copy(),
+            obj_x=np.array([ox]), obj_y=np.array([oy]), obj_heading=np.zeros(1),
+            obj_length=np.full(1, P.OBSTACLE_SIZE), obj_width=np.full(1, P.OBSTACLE_SIZE),
+            hv=P.HVParams.from_dict(self.cfg["hv_params"]), dt=self.dt, frames=self.frames,
+            remove_exited=bool(self.cfg["remove_exited"]), nb=B)
+
+    # ------------------------------------------------------------------ seeding and spawning
+    def _set_seed(self, seed: int | None):
+        self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
+        self.counter[:] = 0
+
+    def _reset_envs(self, envs: np.ndarray, seeds: np.ndarray | None) -> None:
+        """Spawn new episodes in envs (numpy indices), all their rows written at once."""
+        if envs.size == 0:
+            return
+        if seeds is None:
+            seeds = episode_seed(self._seed, envs, self.counter[envs])
+            self.counter[envs] += 1
+        self.last_seed[envs] = seeds
+        cfg, spec, lt = self.cfg, self.spec_road, self.st.lanes.h
+        B, N, A = self.B, self.n_per, self.n_agents
+        E = envs.size
+        x, y, v = np.zeros((E, N)), np.zeros((E, N)), np.zeros((E, N))
+        kind = np.full((E, N), HV, dtype=np.int8)
+        pres = np.zeros((E, N), dtype=bool)
+        ncav, nhv = np.zeros(E, dtype=np.int64), np.zeros(E, dtype=np.int64)
+        for i, s in enumerate(seeds):
+            sp = spawn(cfg, spec, int(s))
+            n = sp["x"].size
+            x[i, :n], y[i, :n], v[i, :n], kind[i, :n] = sp["x"], sp["y"], sp["speed"], sp["kind"]
+            pres[i, :n] = True
+            ncav[i], nhv[i] = sp["n_cav"], sp["n_hv"]
+        heading = np.zeros((E, N))
+        lane = P.closest_lane(lt, x.reshape(-1), y.reshape(-1), heading.reshape(-1)).reshape(E, N)
+        is_cav = pres & (kind == CAV)
+        sidx = np.where(is_cav, P.speed_to_index(v, self._ts), -1)
+        tspeed = np.where(is_cav, self._ts[np.clip(sidx, 0, None)], v)
+        hvp = self.cfg["hv_params"]["LANE_CHANGE_DELAY"]
+        timer = np.where(pres & ~is_cav, ((x + y) * np.pi) % hvp, 0.0)
+        col = np.arange(N)[None, :]
+        srow = np.where(col < ncav[:, None], col, A + col - ncav[:, None])
+        srow = np.where(pres, srow, -1)
+        av = np.where(np.arange(A)[None, :] < ncav[:, None],
+                      envs[:, None] * N + np.arange(A)[None, :], -1)
+        rows = (envs[:, None] * N + col).reshape(-1)
+        xp, st = self.xp, self.st
+        t = xp.asarray
+        put = {"x": x, "y": y, "heading": heading, "speed": v, "kind": kind, "lane": lane,
+               "target_lane": lane, "target_speed": tspeed, "speed_index": sidx,
+               "crashed": np.zeros((E, N), dtype=bool), "timer": timer, "present": pres,
+               "has_impact": np.zeros((E, N), dtype=bool), "steering": np.zeros((E, N)),
+               "acceleration": np.zeros((E, N))}
+        ri = t(rows)
+        for name, a in put.items():
+            getattr(st, name)[ri] = t(a.reshape(-1))
+        st.impact[ri] = 0.0
+        arows = t((envs[:, None] * A + np.arange(A)[None, :]).reshape(-1))
+        st.agent_vehicle[arows] = t(av.reshape(-1))
+        e = t(envs)
+        self.n_cav[e], self.n_hv[e] = t(ncav), t(nhv)
+        self.steps[e] = 0
+        self.alive[e] = t(np.arange(A)[None, :] < ncav[:, None])
+        self.exited[e] = False
+        self.ep_reward[e] = 0.0
+        self.speed_sum[e] = 0.0
+        self.speed_n[e] = 0
+        self.collision[e] = False
+        self.state_row[e] = t(srow)
+        if self.pet:
+            self.x_hist[e] = np.nan
+            self.code_hist[e] = ABSENT
+            self._track(e, xp.zeros(E, dtype=np.int64))
+
+    # ------------------------------------------------------------------ per-frame tracking
+    def _track(self, envs, frame_idx) -> None:
+        """EpisodeStats.track for envs (index array) at frame indices frame_idx."""
+        st, lt, xp = self.st, self.st.lanes, self.xp
+        N = self.n_per
+        rows = envs[:, None] * N + xp.arange(N)[None, :]
+        pres = st.present[rows]
+        lane = st.lane[rows]
+        code = xp.where(lane == lt.h.conflict_lane, ON_CONFLICT_LANE,
+                        xp.where(lane == lt.h.merge_lane, ON_MERGE_LANE, ELSEWHERE))
+        code = xp.where(pres, code, ABSENT)
+        self.x_hist[envs, frame_idx] = xp.where(pres, st.x[rows], np.nan)
+        self.code_hist[envs, frame_idx] = X.as_int(code).astype(np.int8) if xp is np else \
+            code.to(torch.int8)
+
+    # ------------------------------------------------------------------ observation etc.
+    def _blocks(self, a):
+        return a.reshape(self.B, self.n_per)
+
+    def observation(self):
+        """[B, A, K, F] float32, MergeEnv._observe / kinematics_rows semantics, vectorised."""
+        xp, st, lt = self.xp, self.st, self.st.lanes
+        B, N, A, K = self.B, self.n_per, self.n_agents, self.k_obs
+        x, y = self._blocks(st.x), self._blocks(st.y)
+        sp, h = self._blocks(st.speed), self._blocks(st.heading)
+        pres = self._blocks(st.present)
+        c, s = xp.cos(h), xp.sin(h)
+        feats = xp.stack([xp.ones((B, N)), x, y, sp * c, sp * s, c, s], axis=2)  # [B, N, 7]
+        ex, ey = x[:, :A], y[:, :A]  # agent slot i = row i
+        x0 = lt.x0[self._blocks(st.lane)[:, :A]]
+        d = xp.hypot(x[:, None, :] - ex[:, :, None], y[:, None, :] - ey[:, :, None])
+        cand = pres[:, None, :] & (d < float(self.cfg["perception_distance"]))
+        cand &= ~X.eye_mask(xp, A, N)[None]
+        key = xp.abs((x[:, None, :] - x0[:, :, None]) - (ex[:, :, None] - x0[:, :, None]))
+        key = xp.where(cand, key, np.inf)
+        order = X.argsort_stable(key)[:, :, :K - 1]  # [B, A, K-1]
+        valid = X.take_along(key, order) < np.inf
+        bi = xp.arange(B)[:, None, None]
+        nb = feats[bi, order]  # [B, A, K-1, 7]
+        ego = feats[:, :A]  # [B, A, 7]
+        rel = xp.concatenate([nb[..., :1], nb[..., 1:5] - ego[:, :, None, 1:5], nb[..., 5:]],
+                             axis=3)
+        rel = xp.where(valid[..., None], rel, 0.0)
+        out = xp.concatenate([ego[:, :, None, :], rel], axis=2) / self._scale
+        if self.cfg["obs_clip"]:
+            out[..., 1:5] = xp.clip(out[..., 1:5], -1, 1)
+        out = xp.where(self.alive[:, :, None, None], out, 0.0)
+        return out
+
+    def action_masks(self):
+        """[B, A, 5] bool, MergeEnv.action_masks semantics."""
+        xp, st, lt = self.xp, self.st, self.st.lanes
+        A = self.n_agents
+        rows = (xp.arange(self.B) * self.n_per)[:, None] + xp.arange(A)[None, :]
+        lane, px, py = st.lane[rows], st.x[rows], st.y[rows]
+        left = P.reachable(lt, lt.side_left[lane], px, py)
+        right = P.reachable(lt, lt.side_right[lane], px, py)
+        si = st.speed_index[rows]
+        n = self._ts.size
+        m = xp.stack([left, xp.ones(left.shape, dtype=bool), right, si < n - 1, si > 0], axis=2)
+        return m | ~self.alive[:, :, None]
+
+    def global_state(self):
+        """[B, S, 8] float32, MergeEnv.global_state layout (CAVs by slot, then HVs)."""
+        xp, st = self.xp, self.st
+        B, N, S = self.B, self.n_per, self.n_state
+        h = st.heading
+        c, s = xp.cos(h), xp.sin(h)
+        pres = st.present
+        feat = xp.stack([xp.ones(st.n), xp.where(st.kind == CAV, 1.0, 0.0), st.x, st.y,
+                         st.speed * c, st.speed * s, c, s], axis=1) / self._sscale
+        srow = self.state_row.reshape(-1)
+        ok = pres & (srow >= 0)
+        dest = (xp.arange(B * N) // N) * S + srow
+        out = xp.zeros((B * S, len(STATE_FEATURES)))
+        out[dest[ok]] = feat[ok]
+        return out.reshape(B, S, -1)
+
+    def rewards(self, acting):
+        """[B, A] float64, paper eq. 2 (merge.reward_terms), headway as MergeEnv._headway."""
+        xp, st, lt, cfg = self.xp, self.st, self.st.lanes, self.cfg
+        A = self.n_agents
+        x, lane = self._blocks(st.x), self._blocks(st.lane)
+        pres = self._blocks(st.present)
+        ex, el = x[:, :A], lane[:, :A]
+        ahead = pres[:, None, :] & (lane[:, None, :] == el[:, :, None]) & (x[:, None, :] > ex[:, :, None])
+        gap = xp.where(ahead, x[:, None, :] - ex[:, :, None], np.inf)
+        hd = xp.minimum(xp.amin(gap, axis=2), float(cfg["headway_default"]))
+        v = self._blocks(st.speed)[:, :A]
+        crashed = self._blocks(st.crashed)[:, :A]
+        lo, hi = cfg["speed_reward_range"]
+        L = self.spec_road.merge_end - self.spec_road.merge_start
+        r_c = xp.where(crashed, -1.0, 0.0)
+        r_s = xp.clip((v - lo) / (hi - lo), 0.0, 1.0)
+        vpos = v > 0
+        r_h = xp.where(vpos, xp.minimum(0.0, xp.log(hd / (cfg["headway_time"]
+                                                          * xp.where(vpos, v, 1.0)))), 0.0)
+        on_merge = el == lt.h.merge_lane
+        r_m = xp.where(on_merge, -xp.exp(-((ex - self.spec_road.merge_end) ** 2) / (10.0 * L)),
+                       0.0)
+        total = (cfg["collision_weight"] * r_c + cfg["speed_weight"] * r_s
+                 + cfg["headway_weight"] * r_h + cfg["merge_weight"] * r_m)
+        return xp.where(acting, total, 0.0)
+
+    # ------------------------------------------------------------------ stepping
+    def step_arrays(self, actions):
+        """One decision for every env (actions [B, A] in the state's namespace). Returns a dict
+        of namespace arrays: rewards [B, A], terminated, truncated [B], and for the envs whose
+        episode ended, their metrics (``episode``: dict of [B] arrays, valid where done)."""
+        xp, st = self.xp, self.st
+        B, N, A, F = self.B, self.n_per, self.n_agents, self.frames
+        acting = X.copy(self.alive)
+        out = {}
+        benv = xp.arange(B)
+        frame = [0]
+
+        def on_frame(_st):
+            frame[0] += 1
+            if self.pet:
+                self._track(benv, xp.clip(self.steps * F + frame[0], 0, self._tgrid.size - 1))
+
+        def before_exit(_st):
+            out["rewards"] = self.rewards(acting)
+
+        present_before = None
+        a = xp.asarray(actions).reshape(-1)
+        P._step_decision_inplace(st, a, on_frame=on_frame, before_exit=before_exit)
+        rows = (benv * N)[:, None] + xp.arange(A)[None, :]
+        slot_has_cav = xp.arange(A)[None, :] < self.n_cav[:, None]
+        crashed = st.crashed[rows] & slot_has_cav
+        gone = slot_has_cav & ~st.present[rows] & ~crashed
+        del present_before
+        self.exited |= gone
+        self.alive = acting & ~crashed & ~self.exited
+        self.steps += 1
+        r = out["rewards"]
+        n_act = acting.sum(axis=1)
+        self.ep_reward += xp.where(n_act > 0, r.sum(axis=1) / xp.maximum(n_act, 1), 0.0)
+        sp = st.speed[rows]
+        self.speed_sum += xp.where(self.alive, sp, 0.0).sum(axis=1)
+        self.speed_n += self.alive.sum(axis=1)
+        any_crash = self._blocks(st.crashed & st.present).any(axis=1)
+        self.collision |= any_crash
+        term_on = self.cfg["terminate_on"]
+        terminated = ~self.alive.any(axis=1)
+        if term_on == "cav_crash":
+            terminated = terminated | crashed.any(axis=1)
+        elif term_on == "any_crash":
+            terminated = terminated | any_crash
+        truncated = ~terminated & (self.steps >= self.horizon)
+        out["terminated"], out["truncated"] = terminated, truncated
+        done = terminated | truncated
+        out["done"] = done
+        out["episode"] = self._episode_metrics(done)
+        return out
+
+    def _episode_metrics(self, done):
+        xp = self.xp
+        B = self.B
+        ep = {k: xp.zeros(B) for k in EPISODE_KEYS}
+        if not done.any():
+            return ep
+        ep["reward"] = xp.where(done, self.ep_reward, 0.0)
+        ep["collision"] = xp.where(done & self.collision, 1.0, 0.0)
+        ep["success"] = xp.where(done & ~self.collision, 1.0, 0.0)
+        avg = self.speed_sum / xp.maximum(self.speed_n, 1)
+        avg = xp.where(self.speed_n > 0, avg, np.nan)
+        ep["avg_speed"] = xp.where(done, avg, 0.0)
+        ep["n_cav"] = xp.where(done, self.n_cav * 1.0, 0.0)
+        ep["steps"] = xp.where(done, self.steps * 1.0, 0.0)
+        pet = np.zeros(B)
+        for b in X.to_list(xp.flatnonzero(done)):
+            pet[b] = self.episode_pet(b)
+        ep["avg_pet"] = xp.asarray(pet)
+        return ep
+
+    def episode_pet(self, b: int) -> float:
+        """avg PET (s) of env b's episode so far (NaN when none or ``pet=False``)."""
+        vals = self.episode_pets(b)
+        return float(np.mean(vals)) if vals else float("nan")
+
+    def episode_pets(self, b: int) -> list[float]:
+        if not self.pet:
+            return []
+        nf = int(self.steps[b]) * self.frames + 1
+        if nf < 2:
+            return []
+        x = X.to_numpy(self.x_hist[b, :nf])
+        code = X.to_numpy(self.code_hist[b, :nf])
+        return merge_pet(self._tgrid[:nf], np.nan_to_num(x, nan=-1e9), code,
+                         float(self.cfg["vehicle_length"]),
+                         (self.spec_road.merge_start, self.spec_road.merge_end))
+
+    # ------------------------------------------------------------------ TorchRL
+    def _tt(self, a, dtype=None):
+        t = torch.from_numpy(np.ascontiguousarray(a)) if isinstance(a, np.ndarray) else a
+        t = t.to(self.device)
+        return t if dtype is None else t.to(dtype)
+
+    def _obs_td(self, reward=None, episode=None) -> TensorDict:
+        B, A = self.B, self.n_agents
+        agents = {"observation": self._tt(self.observation(), torch.float32),
+                  "action_mask": self._tt(self.action_masks(), torch.bool),
+                  "alive": self._tt(X.copy(self.alive), torch.bool)}  # no shared memory
+        if reward is not None:
+            agents["reward"] = self._tt(reward, torch.float32).unsqueeze(-1)
+        if episode is None:
+            ep = {k: torch.zeros(B, 1, dtype=torch.float32, device=self.device)
+                  for k in EPISODE_KEYS}
+        else:
+            ep = {k: self._tt(v, torch.float32).reshape(B, 1) for k, v in episode.items()}
+        return TensorDict(
+            {"agents": TensorDict(agents, batch_size=[B, A], device=self.device),
+             "state": self._tt(self.global_state(), torch.float32),
+             "episode": TensorDict(ep, batch_size=[B], device=self.device)},
+            batch_size=[B], device=self.device)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        B = self.B
+        mask = np.ones(B, dtype=bool)
+        seeds = None
+        if tensordict is not None:
+            if "_reset" in tensordict.keys():
+                mask = tensordict.get("_reset").reshape(B).cpu().numpy().astype(bool)
+            if "episode_seed" in tensordict.keys():
+                seeds = tensordict.get("episode_seed").reshape(B).cpu().numpy().astype(np.int64)
+        envs = np.flatnonzero(mask)
+        self._reset_envs(envs, None if seeds is None else seeds[envs])
+        td = self._obs_td()
+        z = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
+        for key in ("done", "terminated", "truncated"):
+            td.set(key, z.clone())
+        return td
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        act = tensordict.get(("agents", "action"))
+        act = act.detach().cpu().numpy().astype(np.int64) if self.xp is np else act.to(
+            self.st.x.device, torch.int64)
+        out = self.step_arrays(act)
+        td = self._obs_td(reward=out["rewards"], episode=out["episode"])
+        td.set("terminated", self._tt(out["terminated"], torch.bool).reshape(self.B, 1))
+        td.set("truncated", self._tt(out["truncated"], torch.bool).reshape(self.B, 1))
+        td.set("done", self._tt(out["done"], torch.bool).reshape(self.B, 1))
+        return td
+
+    # ------------------------------------------------------------------ Scene of one env
+    def scene(self, b: int = 0) -> Scene:
+        """Env ``b``'s scene (rows: its vehicles on the road, in spawn order)."""
+        st = self.st.block(int(b)).numpy()
+        rows = np.flatnonzero(st.present)
+        local = np.full(self.n_per, -1, dtype=np.int64)
+        local[rows] = np.arange(rows.size)
+        alive = X.to_numpy(self.alive[b])
+        agent_vehicle = np.where(alive, local[np.arange(self.n_agents)], -1)
+        imp = np.where(st.has_impact[rows, None], st.impact[rows], np.nan)
+        nf = int(self.steps[b]) * self.frames
+        return Scene(
+            road=self.spec_road, t=float(self._tgrid[min(nf, self._tgrid.size - 1)]),
+            step=int(self.steps[b]), vid=st.vid[rows].copy(), kind=st.kind[rows].copy(),
+            x=st.x[rows], y=st.y[rows], heading=st.heading[rows], speed=st.speed[rows],
+            length=st.length[rows], width=st.width[rows], lane=st.lane[rows],
+            target_lane=st.target_lane[rows], target_speed=st.target_speed[rows],
+            speed_index=np.where(st.kind[rows] == CAV, st.speed_index[rows], -1),
+            crashed=st.crashed[rows], timer=np.where(st.kind[rows] == HV, st.timer[rows], 0.0),
+            agent_vehicle=agent_vehicle, action_mask=X.to_numpy(self.action_masks()[b]),
+            target_speeds=self._ts.copy(), hv_params=dict(self.cfg["hv_params"]),
+            impact=imp.reshape(-1, 2), dt=self.dt, frames=self.frames)
+
+    def sim_state(self, b: int = 0) -> P.SimState:
+        """Env ``b``'s physics state (numpy, present rows only), as SimState.from_env gives."""
+        return P.SimState.from_scene(self.scene(b), remove_exited=bool(self.cfg["remove_exited"]))
+
+    def load_state(self, b: int, state: P.SimState) -> None:
+        """Put a single (numpy) SimState, e.g. ``SimState.from_env(merge_env)``, into env b:
+        its rows become b's first rows (CAV slots = the state's agent rows, which must be its
+        first rows, as MergeEnv orders them); per-episode counters are left as they are."""
+        n = state.n
+        if n > self.n_per:
+            raise ValueError(f"state has {n} vehicles, env slots {self.n_per}")
+        st, t, N, A = self.st, self.xp.asarray, self.n_per, self.n_agents
+        rows = t(b * N + np.arange(N))
+        pad = N - n
+        for name in P._ARRAYS:
+            if name == "agent_vehicle":
+                continue
+            a = X.to_numpy(getattr(state, name))
+            fill = np.zeros((pad,) + a.shape[1:], dtype=a.dtype)
+            if name in ("length", "width"):
+                fill[:] = self.cfg["vehicle_" + name]
+            elif name == "vid":
+                fill[:] = np.arange(n, N)  # unused rows keep ids of their own
+            getattr(st, name)[rows] = t(np.concatenate([a, fill]))
+        st.present[rows[n:]] = False
+        av = X.to_numpy(state.agent_vehicle)
+        st.agent_vehicle[t(b * A + np.arange(A))] = t(np.where(av >= 0, b * N + av, -1))
+        ncav = int((X.to_numpy(state.kind) == CAV).sum())
+        self.n_cav[b] = ncav
+        self.alive[b] = t(av >= 0)
+        col = np.arange(N)
+        srow = np.where(col < ncav, col, A + col - ncav)
+        self.state_row[b] = t(np.where(col < n, srow, -1))

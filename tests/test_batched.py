@@ -1,0 +1,144 @@
+"""The batched backend (ldpd.sim.batched) against highway-env's MergeEnv: dynamics, observation,
+mask, reward, state, episode metrics; TorchRL specs, Collector, seeding; the torch array path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from ldpd.envs import make_env
+from ldpd.envs.merge import MergeEnv
+from ldpd.sim import SimState
+from ldpd.sim import physics as P
+from ldpd.sim.batched import BatchedMergeEnv, episode_seed
+
+POS_TOL, SPEED_TOL = 1e-3, 1e-3
+CASES = [(s, d) for s in (1, 2) for d in ("easy", "medium", "hard")]
+
+
+def _valid(rng, mask):
+    return np.array([rng.choice(np.flatnonzero(m)) for m in mask], dtype=np.int64)
+
+
+def _compare(st, scene):
+    rows = {int(v): i for i, v in enumerate(st.vid) if st.present[i]}
+    idx = np.array([rows[int(v)] for v in scene.vid], dtype=np.int64)
+    same = set(st.vid[st.present].tolist()) == set(scene.vid.tolist())
+    dpos = max(np.abs(st.x[idx] - scene.x).max(initial=0), np.abs(st.y[idx] - scene.y).max(initial=0))
+    dv = np.abs(st.speed[idx] - scene.speed).max(initial=0)
+    flags = (st.crashed[idx] == scene.crashed).all() and (st.lane[idx] == scene.lane).all()
+    return same and dpos < POS_TOL and dv < SPEED_TOL and flags
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+@pytest.mark.parametrize("scenario,density", CASES)
+def test_one_step_from_highway_states(scenario, density, backend):
+    """States from MergeEnv episodes (SimState.from_env) loaded into the batched env, one
+    decision by its stepping code vs env.step: positions, speeds, crash/lane flags, then the
+    observation, mask, reward, state and done of the batched env vs MergeEnv's."""
+    cfg = {"scenario": scenario, "density": density, "terminate_on": "never"}
+    env = MergeEnv(cfg)
+    be = BatchedMergeEnv(cfg, num_envs=2, seed=0, array_backend=backend, pet=False)
+    rng = np.random.default_rng(scenario * 10 + len(density))
+    env.reset(seed=scenario * 100 + len(density))
+    n = 0
+    for t in range(12):
+        if t % 3 == 0:  # a few states along the episode
+            a = _valid(rng, env.action_masks())
+            be.load_state(1, SimState.from_env(env))
+            acts = np.stack([np.full_like(a, P.IDLE), a])
+            out = be.step_arrays(acts if backend == "numpy" else torch.as_tensor(acts))
+            _, _, term, trunc, info = env.step(a)
+            assert _compare(be.st.block(1).numpy(), env.scene())
+            assert np.allclose(np.asarray(out["rewards"][1]), info["agent_rewards"], atol=1e-4)
+            assert bool(out["terminated"][1]) == term
+            assert np.allclose(np.asarray(be.observation()[1], dtype=np.float32),
+                               env._observe(), atol=1e-6)
+            assert (np.asarray(be.action_masks()[1]) == env.action_masks()).all()
+            assert np.allclose(np.asarray(be.global_state()[1], dtype=np.float32),
+                               env.global_state(), atol=1e-6)
+            n += 1
+        else:
+            env.step(_valid(rng, env.action_masks()))
+        if env.done:
+            break
+    assert n >= 1
+
+
+@pytest.mark.parametrize("scenario,density", [(1, "easy"), (2, "hard")])
+def test_same_seed_same_episode_as_merge_env(scenario, density):
+    """A batched episode spawned from episode seed e is MergeEnv.reset(seed=e)'s episode, and
+    stepping both with the same actions gives the same episode metrics."""
+    cfg = {"scenario": scenario, "density": density}
+    be = BatchedMergeEnv(cfg, num_envs=2, seed=3)
+    seeds = be.last_seed.copy()
+    assert (seeds == episode_seed(3, [0, 1], [0, 0])).all()
+    envs = [MergeEnv(cfg) for _ in seeds]
+    for e, s in zip(envs, seeds):
+        e.reset(seed=int(s))
+    for b, e in enumerate(envs):
+        assert _compare(be.sim_state(b), e.scene())
+    rng = np.random.default_rng(0)
+    ended = {}
+    for _ in range(100):
+        acts = np.stack([_valid(rng, e.action_masks()) for e in envs])
+        out = be.step_arrays(acts)
+        for b, e in enumerate(envs):
+            if e.done or b in ended:
+                continue
+            _, _, term, trunc, info = e.step(acts[b])
+            assert bool(out["done"][b]) == (term or trunc)
+            if term or trunc:
+                ended[b] = True
+                for k in ("reward", "avg_speed", "steps", "collision"):
+                    assert float(out["episode"][k][b]) == pytest.approx(float(info[k]), abs=1e-6)
+                a, m = float(out["episode"]["avg_pet"][b]), float(info["avg_pet"])
+                assert (np.isnan(a) and np.isnan(m)) or a == pytest.approx(m, abs=1e-9)
+        if len(ended) == len(envs):
+            break
+    assert len(ended) == len(envs)
+
+
+def test_specs_collector_and_seeding():
+    env = make_env(2, "hard", num_envs=4, seed=0, backend="batched")
+    check_env_specs(env)
+    td = env.rollout(30, break_when_any_done=False)
+    assert td.batch_size == (4, 30)
+    assert td["agents", "observation"].shape == (4, 30, 8, 5, 7)
+    assert td["state"].shape == (4, 30, 16, 8)
+    assert td["next", "agents", "reward"].shape == (4, 30, 8, 1)
+    done = td["next", "done"].squeeze(-1)
+    assert done.any()  # hard random drivers crash within 30 steps: partial resets happened
+    assert (td["next", "episode", "steps"][done] >= 1).all()
+    assert (td["next", "episode", "steps"][~done] == 0).all()
+    idle = ~td["agents", "alive"]
+    assert (td["next", "agents", "reward"][idle] == 0).all()
+    assert td["next", "agents", "action_mask"][~td["next", "agents", "alive"]].all()
+    # same seed, same rollout
+    torch.manual_seed(0)
+    a = make_env(1, "medium", num_envs=3, seed=7, backend="batched").rollout(
+        40, break_when_any_done=False)
+    torch.manual_seed(0)
+    b = make_env(1, "medium", num_envs=3, seed=7, backend="batched").rollout(
+        40, break_when_any_done=False)
+    assert torch.equal(a["next", "agents", "observation"], b["next", "agents", "observation"])
+    assert not torch.equal(a[0]["agents", "observation"], a[1]["agents", "observation"])
+    # a Collector over it
+    from torchrl.collectors import Collector
+
+    env = make_env(1, "easy", num_envs=8, seed=1, backend="batched")
+    col = Collector(env, None, frames_per_batch=8 * 20, total_frames=8 * 60)
+    n = 0
+    for batch in col:
+        assert batch.numel() == 160
+        n += int(batch["next", "done"].sum())
+    col.shutdown()
+    assert n >= 1
+    # scene(b) feeds the Safety Checker
+    from ldpd.teacher.safety_checker import SafetyChecker
+
+    sc = env.scene(3)
+    res = SafetyChecker(n_step=3, seed=0).check(sc, np.full(env.n_agents, P.IDLE))
+    assert res.actions.shape == (env.n_agents,)

@@ -77,6 +77,7 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
     seed_everything(int(cfg.seed), int(cfg.threads))
     quiet_libraries()
     extra: dict = {}
+    teacher = None
     if cfg.checkpoint is not None:
         state = load_checkpoint(cfg.checkpoint)
         trained = state["config"]
@@ -103,7 +104,6 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             cfg.teacher.kind = "llm"
         check(cfg)
         env = build_env(cfg, 1, int(cfg.seed), backend="highway")
-        teacher = None
         if cfg.driver == "random":
             act = random_act(int(cfg.seed))
         else:

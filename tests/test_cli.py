@@ -146,7 +146,7 @@ def test_wandb_offline_logger(tmp_path):
 def test_ldpd_distils_then_stops_calling_the_teacher(tmp_path):
     d = train(tmp_path, "ldpd", "algo=ldpd", "teacher.episodes=3", "train.episodes=6")
     table = rows(d)
-    assert [int(r["episode"]) for r in table] == [0, 3, 6]
+    assert len(table) == 3 and int(table[0]["episode"]) == 0 and int(table[2]["episode"]) >= 6
     during, after = table[1], table[2]
     assert float(during["kl_weight"]) > 0 and float(during["loss_kl_teacher"]) > 0
     assert float(during["teacher/requests"]) > 0

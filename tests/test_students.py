@@ -33,10 +33,11 @@ def build(name: str, state_shape=(12, 8), **kw):
 
 @pytest.fixture(scope="module")
 def batch():
-    # scenario 1 medium: 6 slots, 4-6 CAVs, so some slots are padding, others die mid-run
-    env = make_env(1, "medium", seed=3)
-    actor = make_actor((5, 7), 5, [32, 32])
+    # scenario 1 medium: 6 slots for 4-6 CAVs; with terminate_on=never crashed CAVs stay dead
+    # slots while the episode goes on
+    env = make_env(1, "medium", seed=4, terminate_on="never")
     torch.manual_seed(1)
+    actor = make_actor((5, 7), 5, [32, 32])
     with torch.no_grad():
         td = env.rollout(100, actor, break_when_any_done=False)
     assert (~td["agents", "alive"]).any()
@@ -98,7 +99,7 @@ def test_kl_value_and_gradient_on_known_distributions():
     logp = torch.log_softmax(logits, -1)
     kl = kl_divergence(p_t, logp)
     expect = sum(p * math.log(p / 0.2) for p in (0.7, 0.2, 0.1))
-    assert float(kl) == pytest.approx(expect, rel=1e-6)
+    assert float(kl.detach()) == pytest.approx(expect, rel=1e-6)
     kl.sum().backward()
     # d KL / d logits = softmax(logits) - p_T
     assert torch.allclose(logits.grad, torch.full((1, 5), 0.2) - p_t, atol=1e-6)

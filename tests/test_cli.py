@@ -154,3 +154,25 @@ def test_ldpd_distils_then_stops_calling_the_teacher(tmp_path):
     assert float(after["kl_weight"]) == 0 and after["loss_kl_teacher"] == ""
     assert after["teacher/requests"] == during["teacher/requests"]
     assert json.loads((d / "eval.json").read_text())["algo"] == "ldpd"
+
+
+def test_ldpd_with_an_llm_teacher_over_http(tmp_path, fake_llm):
+    """The whole real-LLM path in training: litellm -> HTTP -> a fake OpenAI server on
+    127.0.0.1 answering every request with a plain-text decision (and, every 7th, garbage)."""
+    calls = {"n": 0}
+
+    def responder(body):
+        calls["n"] += 1
+        return {"garbage": True} if calls["n"] % 7 == 0 else {"text": "Thought: keep lane.\nFinal Answer: IDLE"}
+
+    fake_llm.responder = responder
+    d = train(tmp_path, "llm", "algo=ldpd", "teacher=llm", "teacher.model=openai/fake",
+              f"teacher.api_base={fake_llm.api_base}", "teacher.use_tools=false",
+              "teacher.timeout_s=5", f"teacher.cache_dir={tmp_path}/cache",
+              "teacher.episodes=3", "train.episodes=4")
+    table = rows(d)
+    requests = float(table[1]["teacher/requests"])
+    assert requests > 0 and fake_llm.count >= requests
+    fallbacks = float(table[1]["teacher/fallbacks"])
+    assert 0 < fallbacks < requests  # the garbage answers fell back, the rest were used
+    assert (tmp_path / "cache").exists() and any((tmp_path / "cache").rglob("*.json"))

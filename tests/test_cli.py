@@ -176,3 +176,20 @@ def test_ldpd_with_an_llm_teacher_over_http(tmp_path, fake_llm):
     fallbacks = float(table[1]["teacher/fallbacks"])
     assert 0 < fallbacks < requests  # the garbage answers fell back, the rest were used
     assert (tmp_path / "cache").exists() and any((tmp_path / "cache").rglob("*.json"))
+
+
+def test_checkpoint_scores_the_same_on_both_backends(runs):
+    tmp, dirs = runs
+    results = {}
+    for backend in ("highway", "batched"):
+        out = tmp / f"both_{backend}"
+        r = cli("ldpd.evaluate", f"checkpoint={dirs['mappo']}", f"env.backend={backend}",
+                "eval.seeds=[0,20,40,60]", "record.enabled=false", f"hydra.run.dir={out}",
+                cwd=tmp)
+        assert r.returncode == 0, r.stderr[-3000:]
+        results[backend] = json.loads((out / "eval.json").read_text())
+    h, b = results["highway"], results["batched"]
+    assert b["backend"] == "batched" and b["episodes"] == h["episodes"] == 4
+    assert b["success_rate"] == h["success_rate"] and b["collision_rate"] == h["collision_rate"]
+    assert b["reward"] == pytest.approx(h["reward"], rel=1e-5)
+    assert b["avg_speed"] == pytest.approx(h["avg_speed"], rel=1e-5)

@@ -88,6 +88,8 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         cfg.algo = OmegaConf.merge(cfg.algo, trained["algo"])
         check(cfg)
         env = build_env(cfg, 1, int(cfg.seed), backend="highway")
+        if cfg.env.backend == "batched":  # all seeds at once on the batched backend
+            env = build_env(cfg, len(cfg.eval.seeds), int(cfg.seed), backend="batched")
         algo = build_students(cfg, env)
         algo.actor.load_state_dict(state["algo"]["actor"])
         act = student_act(algo.actor, bool(cfg.eval.deterministic))
@@ -113,6 +115,18 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             act = teacher_act(teacher)
         name = f"driver_{cfg.driver}"
     recorder = None
+    if cfg.env.backend == "batched":
+        if cfg.checkpoint is None:
+            raise ValueError("env.backend=batched evaluates checkpoints only (drivers run on "
+                             "the highway backend)")
+        from ldpd.evaluation import run_episodes_batched
+
+        episodes = run_episodes_batched(env, act, list(cfg.eval.seeds))
+        result = {"algo": name, "scenario": int(cfg.scenario), "density": str(cfg.density),
+                  "seed": int(cfg.seed), "backend": "batched", **summarise(episodes), **extra}
+        write_json(os.path.join(run_dir, "eval.json"), result)
+        write_json(os.path.join(run_dir, "eval_episodes.json"), episodes)
+        return result
     if cfg.record.enabled:
         from ldpd.record import RunRecorder
 

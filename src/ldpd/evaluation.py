@@ -108,3 +108,27 @@ def summarise(episodes: list[dict]) -> dict:
         "avg_speed": _nanmean([e["avg_speed"] for e in episodes]),
         "avg_pet": float(np.mean(pets)) if pets else float("nan"),
     }
+
+
+def run_episodes_batched(env, act: Act, seeds) -> list[dict]:
+    """The same protocol on the batched backend: every seed is one env of the batch, all played
+    at once; each env's metrics are taken on its first done step (later steps are ignored)."""
+    from torchrl.envs.utils import step_mdp
+
+    B = env.batch_size[0]
+    if B != len(seeds):
+        raise ValueError(f"the batched env has {B} envs for {len(seeds)} seeds")
+    td = env.reset(TensorDict({"episode_seed": torch.as_tensor(list(seeds)).reshape(B, 1)}, [B]))
+    out: list[dict | None] = [None] * B
+    while any(o is None for o in out):
+        td = act(td, env)
+        td = env.step(td)
+        done = td.get(("next", "done")).reshape(-1)
+        ep = td.get(("next", "episode"))
+        for b in done.nonzero().reshape(-1).tolist():
+            if out[b] is None:
+                m = {k: float(ep.get(k)[b]) for k in ep.keys()}
+                out[b] = {**m, "success": bool(m["success"]), "collision": bool(m["collision"]),
+                          "pet": list(env.episode_pets(b)), "seed": int(seeds[b])}
+        td = step_mdp(td)
+    return out

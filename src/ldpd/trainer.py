@@ -91,6 +91,11 @@ def load_checkpoint(path: str | Path) -> dict:
     for key in ("algo", "config", "episode"):
         if not isinstance(state, dict) or key not in state:
             raise ValueError(f"checkpoint {str(p)!r} is not an ldpd checkpoint (no {key!r})")
+    cfg = state["config"]
+    for key in ("scenario", "density", "seed", "algo", "env"):
+        if not isinstance(cfg, dict) or key not in cfg:
+            raise ValueError(f"checkpoint {str(p)!r} has no {key!r} in its config: written by "
+                             "another ldpd version, or not by ldpd.run")
     return state
 
 

@@ -111,16 +111,18 @@ def bench_record(args) -> None:
 
     from ldpd.envs import make_env
 
+    def idle(td):  # the same actions in every variant, so the same episodes
+        td.set(("agents", "action"), torch.ones_like(td.get(("agents", "alive")), dtype=torch.int64))
+        return td
+
     def run(every: int) -> float:
         tmp = tempfile.mkdtemp()
         try:
             rec = {"run_dir": tmp, "train_every": every, "config": {}} if every else None
             env = make_env(2, "hard", seed=0, record=rec)
-            torch.manual_seed(0)
-            env.rollout(3, break_when_any_done=False)
-            torch.manual_seed(0)
+            env.rollout(3, idle, break_when_any_done=False)
             t0 = time.perf_counter()
-            env.rollout(args.steps, break_when_any_done=False)
+            env.rollout(args.steps, idle, break_when_any_done=False)
             dt = time.perf_counter() - t0
             env.close()
             return args.steps / dt
@@ -128,7 +130,7 @@ def bench_record(args) -> None:
             shutil.rmtree(tmp, ignore_errors=True)
 
     off, default, every = run(0), run(100), run(1)
-    print("== record: scenario 2, hard, TorchRL env, random actions ==")
+    print("== record: scenario 2, hard, TorchRL env, every CAV cruising (IDLE) ==")
     print(f"{'recording':<40}{'steps/s':>10}{'slowdown':>10}")
     print(f"{'off':<40}{off:>10.1f}{0:>9.1f}%")
     print(f"{'every 100th episode (default)':<40}{default:>10.1f}{100 * (1 - default / off):>9.1f}%")

@@ -41,16 +41,22 @@ KEYS = {
 
 
 def _sub_envs(env) -> list:
-    """The MergeTorchEnvs under env, in batch order."""
-    base = env
-    while isinstance(base, TransformedEnv):
-        base = base.base_env
-    if hasattr(base, "scene"):
+    """The MergeTorchEnvs under env, in batch order (unwrapping transforms and a SerialEnv;
+    a batched env's getattr forwards to its workers, so check for it first)."""
+    from ldpd.envs.torchrl_env import MergeTorchEnv
+
+    def unwrap(e):
+        while isinstance(e, TransformedEnv):
+            e = e.base_env
+        return e
+
+    base = unwrap(env)
+    if isinstance(base, MergeTorchEnv):
         return [base]
-    envs = getattr(base, "_envs", None)
+    envs = base.__dict__.get("_envs")
     if envs is None:
-        raise TypeError(f"the teacher needs in-process envs, got {type(base).__name__}")
-    return [e for e in envs]
+        raise TypeError(f"the teacher needs in-process ldpd envs, got {type(base).__name__}")
+    return [unwrap(e) for e in envs]
 
 
 class TeacherTransform(Transform):
@@ -60,34 +66,46 @@ class TeacherTransform(Transform):
         self.n_agents = n_agents
         self.active = True
 
-    def _advise(self, td: TensorDictBase) -> TensorDictBase:
-        batch = td.batch_size
+    def _neutral(self, batch) -> dict:
         A = self.n_agents
-        action = torch.full((*batch, A), -1, dtype=torch.int64)
-        probs = torch.zeros((*batch, A, N_ACTIONS), dtype=torch.float32)
-        valid = torch.zeros((*batch, A), dtype=torch.bool)
-        corrected = torch.zeros((*batch, A), dtype=torch.bool)
+        return {"action": torch.full((*batch, A), -1, dtype=torch.int64),
+                "probs": torch.zeros((*batch, A, N_ACTIONS), dtype=torch.float32),
+                "valid": torch.zeros((*batch, A), dtype=torch.bool),
+                "corrected": torch.zeros((*batch, A), dtype=torch.bool)}
+
+    def _advise(self, td: TensorDictBase, only=None) -> TensorDictBase:
+        """Advice for the envs in ``only`` (all by default); the others keep the advice they
+        had, so a partial reset of a batch asks the teacher about the reset envs alone."""
+        batch = td.batch_size
+        last = getattr(self, "_last", None)
+        out = ({k: v.clone() for k, v in last.items()}
+               if last is not None and last["valid"].shape[:-1] == batch else self._neutral(batch))
+        A = self.n_agents
+        flat = {k: v.view(-1, A, *v.shape[len(batch) + 1:]) for k, v in out.items()}
         envs = _sub_envs(self.parent)
-        for e in envs:
+        for i in range(len(envs)) if only is None else only:
+            e = envs[i]
             e.teacher_reasoning = None  # read by the recorder of that env
-        if self.active:
-            flat = (action.view(-1, A), probs.view(-1, A, N_ACTIONS), valid.view(-1, A),
-                    corrected.view(-1, A))
-            for i, e in enumerate(envs):
+            neutral = self._neutral(())
+            for k in flat:
+                flat[k][i] = neutral[k]
+            if self.active:
                 d = self.teacher.decide(e.scene())
                 e.teacher_reasoning = list(d.reasoning)
-                flat[0][i] = torch.as_tensor(d.action, dtype=torch.int64)
-                flat[1][i] = torch.as_tensor(d.probs, dtype=torch.float32)
-                flat[2][i] = torch.as_tensor(d.valid, dtype=torch.bool)
-                flat[3][i] = torch.as_tensor(d.corrected, dtype=torch.bool)
-        td.set(KEYS["action"], action)
-        td.set(KEYS["probs"], probs)
-        td.set(KEYS["valid"], valid)
-        td.set(KEYS["corrected"], corrected)
+                flat["action"][i] = torch.as_tensor(d.action, dtype=torch.int64)
+                flat["probs"][i] = torch.as_tensor(d.probs, dtype=torch.float32)
+                flat["valid"][i] = torch.as_tensor(d.valid, dtype=torch.bool)
+                flat["corrected"][i] = torch.as_tensor(d.corrected, dtype=torch.bool)
+        self._last = out
+        for k, v in out.items():
+            td.set(KEYS[k], v)
         return td
 
     def _reset(self, tensordict, tensordict_reset):
-        return self._advise(tensordict_reset)
+        only = None
+        if tensordict is not None and "_reset" in tensordict.keys():
+            only = tensordict.get("_reset").reshape(-1).nonzero().reshape(-1).tolist()
+        return self._advise(tensordict_reset, only)
 
     def _step(self, tensordict, next_tensordict):
         return self._advise(next_tensordict)

@@ -142,3 +142,41 @@ def test_specs_collector_and_seeding():
     sc = env.scene(3)
     res = SafetyChecker(n_step=3, seed=0).check(sc, np.full(env.n_agents, P.IDLE))
     assert res.actions.shape == (env.n_agents,)
+
+
+def test_load_state_keeps_slots_when_an_earlier_cav_is_gone():
+    """A highway state whose first CAV crashed or left while later ones drive on, loaded into
+    the batched env after an unrelated state: each vehicle lands on its own slot (row = spawn
+    index), so one decision gives MergeEnv's observation, mask, reward and alive flags."""
+    cfg = {"scenario": 2, "density": "medium", "terminate_on": "never"}
+    be = BatchedMergeEnv(cfg, num_envs=1, seed=0, pet=False)
+    rng = np.random.default_rng(5)
+    found = 0
+    for seed in range(40):
+        env = MergeEnv(cfg)
+        env.reset(seed=seed)
+        for _ in range(100):
+            alive = env._alive.copy()
+            if not alive[0] and alive[1:].any():
+                break
+            _, _, term, trunc, _ = env.step(_valid(rng, env.action_masks()))
+            if term or trunc:
+                break
+        else:
+            continue
+        if alive[0] or not alive[1:].any():
+            continue
+        found += 1
+        be.load_state(0, SimState.from_env(env), n_cav=env.n_cav)
+        assert (be.alive[0] == env._alive).all()
+        a = _valid(rng, env.action_masks())
+        out = be.step_arrays(a[None])
+        _, _, term, _, info = env.step(a)
+        assert np.allclose(out["rewards"][0], info["agent_rewards"], atol=1e-4)
+        assert (be.alive[0] == env._alive).all()
+        assert np.allclose(be.observation()[0].astype(np.float32), env._observe(), atol=1e-6)
+        assert (be.action_masks()[0] == env.action_masks()).all()
+        assert np.allclose(be.global_state()[0].astype(np.float32), env.global_state(), atol=1e-6)
+        if found == 3:
+            break
+    assert found == 3

@@ -107,6 +107,8 @@ def test_sweep_two_seeds(tmp_path, launcher):
     ("algo.lr=-1", ["algo.lr=-1", "> 0"], 2),
     ("teacher.kind=oracle", ["teacher.kind='oracle'", "expert"], 2),
     ("+env.overrides.lane_widht=3", ["lane_widht", "lane_width"], 2),
+    ("env.workers=2", ["env.workers=2", "env.backend=batched"], 2),
+    ("env.workers=0", ["env.workers=0", "> 0"], 2),
 ])
 def test_bad_overrides_fail_before_work(tmp_path, override, words, rc):
     r = cli("ldpd.run", override, "experiment=smoke", f"hydra.run.dir={tmp_path}/bad",

@@ -63,6 +63,7 @@ class EnvConfig:
     backend: str = "highway"
     num_envs: int = 1
     parallel: bool = True
+    workers: int = 1  # batched backend: processes stepping the num_envs episodes
     overrides: dict = field(default_factory=dict)  # any ldpd/merge-v0 config key
 
 
@@ -173,7 +174,7 @@ def check(cfg: Any) -> None:
                 "algo.reward_scale", "algo.epochs", "algo.minibatches", "algo.clip_epsilon",
                 "algo.kfac.lr", "algo.kfac.damping", "algo.kfac.kl_clip", "algo.kfac.Ts",
                 "algo.kfac.Tf", "train.episodes", "train.steps_per_batch", "train.eval_every",
-                "train.eval_episodes", "env.num_envs", "threads"):
+                "train.eval_episodes", "env.num_envs", "env.workers", "threads"):
         _positive(cfg, key)
     for key in ("teacher.update_epochs", "teacher.update_minibatches"):
         _positive(cfg, key)
@@ -204,6 +205,10 @@ def check(cfg: Any) -> None:
     if cfg.env.backend not in ("highway", "batched"):
         raise ExperimentConfigError(
             f"env.backend={cfg.env.backend!r}: allowed values are highway, batched")
+    if cfg.env.workers > 1 and cfg.env.backend != "batched":
+        raise ExperimentConfigError(
+            f"env.workers={cfg.env.workers}: splits env.backend=batched over processes; with "
+            f"env.backend={cfg.env.backend} use env.num_envs and env.parallel")
     # The environment's own keys and values (scenario, density and env.overrides).
     validate_config(env_overrides(cfg))
 

@@ -1,6 +1,6 @@
 """`make fidelity`: the batched backend (ldpd.sim.batched) against the highway backend.
 
-    python -m ldpd.fidelity [--steps-per-config 200] [--episodes 50] [--out docs/fidelity.md]
+    python -m ldpd.fidelity [--steps-per-config 200] [--episodes 300] [--out docs/fidelity.md]
 
 (a) one-decision comparisons: states of MergeEnv episodes (random valid actions; half of them
     with ``terminate_on="never"`` so crashed cars and pending impacts occur), loaded into the
@@ -50,7 +50,7 @@ def one_step(scenario: int, density: str, n_steps: int, seed: int, backend: str 
         env.reset(seed=seed * 1000 + ep)
         while out["n"] < n_steps * (1 if term_on == "cav_crash" else 2):
             a = _valid(rng, env.action_masks())
-            be.load_state(0, SimState.from_env(env))
+            be.load_state(0, SimState.from_env(env), n_cav=env.n_cav)
             res = be.step_arrays(a[None] if backend == "numpy" else torch.as_tensor(a[None]))
             _, _, term, trunc, info = env.step(a)
             st = be.st.block(0).numpy()
@@ -168,7 +168,7 @@ def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="ldpd.fidelity")
     p.add_argument("--steps-per-config", type=int, default=200,
                    help="one-decision comparisons per scenario x density per terminate_on")
-    p.add_argument("--episodes", type=int, default=100,
+    p.add_argument("--episodes", type=int, default=300,
                    help="scripted-policy episodes per scenario x density (300 = full size)")
     p.add_argument("--out", default="docs/fidelity.md")
     args = p.parse_args(argv)

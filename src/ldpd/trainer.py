@@ -46,13 +46,15 @@ def build_env(cfg, num_envs: int, seed: int, teacher_cfg=None, record: dict | No
 
     over = env_overrides(cfg)
     backend = backend or cfg.env.backend
-    if backend == "batched" and (teacher_cfg is not None or cfg.safety_check):
-        raise ValueError("teacher / safety_check run on env.backend=highway only for now "
-                         "(the batched backend has no per-env scene hook in the teacher yet)")
-    # The teacher reads every env's full scene: keep the envs in this process then.
+    # The teacher reads every env's full scene: keep the envs in this process then (the
+    # batched backend is one in-process env; the teacher reads env b through a view of it).
     parallel = bool(cfg.env.parallel) and teacher_cfg is None and not cfg.safety_check
+    workers = int(cfg.env.workers) if backend == "batched" else 1
+    if workers > num_envs:  # e.g. env.workers=2 with env.num_envs=1: one env per worker at most
+        log.warning("env.workers=%d > %d envs: using %d worker(s)", workers, num_envs, num_envs)
+        workers = num_envs
     env = make_env(num_envs=num_envs, seed=seed, parallel=parallel, backend=backend,
-                   record=record, **over)
+                   record=record, workers=workers, **over)
     if teacher_cfg is not None:
         from ldpd.teacher.transform import attach_teacher
 

@@ -19,16 +19,108 @@ from .road import RoadSpec
 ON_CONFLICT_LANE, ON_MERGE_LANE, ELSEWHERE, ABSENT = 0, 1, 2, 3
 
 
-def _crossing(t: np.ndarray, x: np.ndarray, ok: np.ndarray, threshold: float, start: int) -> float | None:
-    """First time from frame ``start`` on at which x reaches ``threshold`` (linear interpolation)."""
-    idx = np.flatnonzero((x[start:] >= threshold) & ok[start:])
-    if idx.size == 0:
-        return None
-    f = start + int(idx[0])
-    if f == 0 or not ok[f - 1] or x[f - 1] >= threshold:
-        return float(t[f])
-    frac = (threshold - x[f - 1]) / (x[f] - x[f - 1])
-    return float(t[f - 1] + frac * (t[f] - t[f - 1]))
+def _first_at_least(run_max: np.ndarray, rows, thr: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Per query q: the first frame f < hi[q] with run_max[rows[q], f] >= thr[q], else -1.
+
+    ``run_max`` [R, T] is a running maximum (non-decreasing along T), so a binary search finds
+    the first frame at which the series itself reaches the threshold; every query at once."""
+    lo = np.zeros(thr.shape, dtype=np.int64)
+    up = hi.astype(np.int64).copy()
+    while True:
+        act = lo < up
+        if not act.any():
+            break
+        mid = (lo + up) // 2
+        ok = run_max[rows, np.minimum(mid, run_max.shape[1] - 1)] >= thr
+        up = np.where(act & ok, mid, up)
+        lo = np.where(act & ~ok, mid + 1, lo)
+    return np.where(lo < hi, lo, -1)
+
+
+def merge_pet_batch(t: np.ndarray, x: np.ndarray, lane: np.ndarray, length: float,
+                    zone: tuple[float, float], n_frames=None) -> list[list[float]]:
+    """``merge_pet`` for E episodes at once: x, lane [E, T, N] (absent: x = -1e9, lane ABSENT),
+    t [T], ``n_frames`` [E] (frames of each episode, default T). Returns E lists of PET values,
+    each in merge_pet's order (per merger in row order: before, after, then the overlaps)."""
+    t = np.asarray(t, dtype=float)
+    x = np.asarray(x, dtype=float)
+    lane = np.asarray(lane)
+    E, T, N = x.shape
+    nf = np.full(E, T, dtype=np.int64) if n_frames is None else np.asarray(n_frames, np.int64)
+    live = np.arange(T)[None, :, None] < nf[:, None, None]
+    on_main = (lane == ON_CONFLICT_LANE) & live
+    # Mergers: the first frame on the main lane after having been on the merge lane.
+    was_merging = np.maximum.accumulate((lane == ON_MERGE_LANE) & live, axis=1)
+    entered = was_merging & on_main
+    has = entered.any(axis=1)  # [E, N]
+    qe, qm = np.nonzero(has)  # row-major: by episode, then merger row m ascending
+    out: list[list[float]] = [[] for _ in range(E)]
+    if qe.size == 0:
+        return out
+    f_m = np.argmax(entered[qe, :, qm], axis=1)
+    x_m = x[qe, f_m, qm]
+    keep = (zone[0] <= x_m) & (x_m <= zone[1])
+    qe, qm, f_m, x_m = qe[keep], qm[keep], f_m[keep], x_m[keep]
+    Q = qe.size
+    if Q == 0:
+        return out
+    m_in = t[f_m]
+    # Crossings of series (e, j) from frame 0: first frames where the running max of x over the
+    # frames on the main lane reaches the threshold.
+    xs = x.transpose(0, 2, 1).reshape(E * N, T)  # series rows e * N + j
+    oks = on_main.transpose(0, 2, 1).reshape(E * N, T)
+    run = np.maximum.accumulate(np.where(oks, xs, -np.inf), axis=1)
+    # The merger's own exit, searched from f_m on.
+    own = qe * N + qm
+    after_fm = np.arange(T)[None, :] >= f_m[:, None]
+    own_run = np.maximum.accumulate(np.where(oks[own] & after_fm, xs[own], -np.inf), axis=1)
+    f_out = _first_at_least(own_run, np.arange(Q), x_m + length, nf[qe])
+    m_out = _crossing_rows(t, xs[own], oks[own], np.arange(Q), np.maximum(f_out, 0),
+                           x_m + length)
+    m_out = np.where(f_out >= 0, m_out, np.nan)
+    # Every other vehicle j of the merger's episode: entry and exit of the conflict area.
+    jj = np.broadcast_to(np.arange(N)[None, :], (Q, N))
+    rows = (qe[:, None] * N + jj).reshape(-1)
+    hi = np.repeat(nf[qe], N)
+    lo_thr = np.repeat(x_m - length, N)
+    hi_thr = np.repeat(x_m + length, N)
+    f_in = _first_at_least(run, rows, lo_thr, hi)
+    f_ex = _first_at_least(run, rows, hi_thr, hi)
+    j_in = np.where(f_in >= 0, _crossing_rows(t, xs, oks, rows, np.maximum(f_in, 0), lo_thr),
+                    np.nan).reshape(Q, N)
+    j_out = np.where(f_ex >= 0, _crossing_rows(t, xs, oks, rows, np.maximum(f_ex, 0), hi_thr),
+                     np.nan).reshape(Q, N)
+    other = jj != qm[:, None]
+    has_in, has_out = ~np.isnan(j_in), ~np.isnan(j_out)
+    both = other & has_in & has_out
+    mo = m_out[:, None]
+    is_before = both & (j_out <= m_in[:, None])
+    is_after = both & ~is_before & ~np.isnan(mo) & (j_in >= mo)
+    overlap = (both & ~is_before & ~is_after) | (other & has_in & ~has_out & np.isnan(mo))
+    with np.errstate(invalid="ignore"):
+        before = np.where(is_before, m_in[:, None] - j_out, np.inf).min(axis=1)
+        after = np.where(is_after, j_in - mo, np.inf).min(axis=1)
+    n_over = overlap.sum(axis=1)
+    for e, b, a, k in zip(qe.tolist(), before.tolist(), after.tolist(), n_over.tolist()):
+        vals = out[e]
+        if b != np.inf:
+            vals.append(b)
+        if a != np.inf:
+            vals.append(a)
+        vals.extend([0.0] * k)
+    return out
+
+
+def _crossing_rows(t, xs, oks, rows, f, thr) -> np.ndarray:
+    """The time at which series ``rows`` of xs (ok where oks, [R, T]) reach thr, given f, the
+    first frame at or above thr: interpolated from frame f - 1 when that frame is ok and below
+    thr, else t[f] (merge_pet's definition)."""
+    fp = np.maximum(f - 1, 0)
+    xf, xp = xs[rows, f], xs[rows, fp]
+    exact = (f == 0) | ~oks[rows, fp] | (xp >= thr)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inter = t[fp] + (thr - xp) / (xf - xp) * (t[f] - t[fp])
+    return np.where(exact, t[f], inter)
 
 
 def merge_pet(t: np.ndarray, x: np.ndarray, lane: np.ndarray, length: float,
@@ -36,46 +128,12 @@ def merge_pet(t: np.ndarray, x: np.ndarray, lane: np.ndarray, length: float,
     """PET values (s) of the interacting pairs at the merge.
 
     t: [T] times; x: [T, N] longitudinal positions; lane: [T, N] codes ON_CONFLICT_LANE,
-    ON_MERGE_LANE, ELSEWHERE, ABSENT.
+    ON_MERGE_LANE, ELSEWHERE, ABSENT. (One episode of :func:`merge_pet_batch`.)
     """
-    t = np.asarray(t, dtype=float)
     x = np.asarray(x, dtype=float)
-    lane = np.asarray(lane)
-    T, N = x.shape
-    pets: list[float] = []
-    on_main = lane == ON_CONFLICT_LANE
-    for m in range(N):
-        was_merging = np.maximum.accumulate(lane[:, m] == ON_MERGE_LANE)
-        entered = np.flatnonzero(was_merging & on_main[:, m])
-        if entered.size == 0:
-            continue
-        f_m = int(entered[0])
-        x_m = x[f_m, m]
-        if not zone[0] <= x_m <= zone[1]:
-            continue
-        m_in = float(t[f_m])
-        m_out = _crossing(t, x[:, m], on_main[:, m], x_m + length, f_m)
-        before, after, overlap = None, None, []
-        for j in range(N):
-            if j == m:
-                continue
-            # j must be on the conflict lane while it passes the area
-            j_in = _crossing(t, x[:, j], on_main[:, j], x_m - length, 0)
-            j_out = _crossing(t, x[:, j], on_main[:, j], x_m + length, 0)
-            if j_in is None or j_out is None:
-                if j_in is not None and m_out is None:
-                    overlap.append(0.0)
-                continue
-            if j_out <= m_in:
-                gap = m_in - j_out
-                before = gap if before is None else min(before, gap)
-            elif m_out is not None and j_in >= m_out:
-                gap = j_in - m_out
-                after = gap if after is None else min(after, gap)
-            else:
-                overlap.append(0.0)
-        pets += [p for p in (before, after) if p is not None] + overlap
-    return pets
+    if x.shape[0] == 0 or x.ndim != 2:
+        return []
+    return merge_pet_batch(t, x[None], np.asarray(lane)[None], length, zone)[0]
 
 
 class EpisodeStats:

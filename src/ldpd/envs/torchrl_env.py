@@ -126,12 +126,15 @@ class MergeTorchEnv(EnvBase):
 
 def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: int | None = None,
              parallel: bool = True, device: str = "cpu", render_mode: str | None = None,
-             record: dict | None = None, **config_overrides):
+             record: dict | None = None, workers: int = 1, **config_overrides):
     """The TorchRL env the students train on: one ``MergeTorchEnv``, or ``num_envs`` of them in a
     ``ParallelEnv`` (worker processes) or ``SerialEnv`` (``parallel=False``).
 
     ``record={"run_dir", "train_every", "config"}`` records every ``train_every``-th episode of
-    each env to MCAP from inside the env (``ldpd.record.transform``)."""
+    each env to MCAP from inside the env (``ldpd.record.transform``); on the batched backend
+    (``backend="batched"``: one ``BatchedMergeEnv`` of ``num_envs`` episodes) batch index b
+    records as worker b does on the highway backend). ``workers=W`` steps a batched env's
+    episodes in W processes (``ldpd.sim.workers``): the same episodes, more cores."""
     backend = config_overrides.pop("backend", "highway")
     if backend not in ("highway", "batched"):
         raise C.ConfigError(f"backend={backend!r}: allowed values are highway, batched")
@@ -139,10 +142,30 @@ def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: 
         raise C.ConfigError(f"num_envs={num_envs!r}: expected a positive integer")
     config = {"scenario": scenario, "density": density, **config_overrides}
     C.validate_config(config)  # fail here, in the caller's process, not inside a worker
+    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
+        raise C.ConfigError(f"workers={workers!r}: expected a positive integer")
+    if workers > 1 and backend != "batched":
+        raise C.ConfigError(f"workers={workers} splits the batched backend over processes; "
+                            "with backend=highway use num_envs and parallel")
     if backend == "batched":  # one env object stepping num_envs episodes (ldpd.sim.batched)
-        from ldpd.sim.batched import BatchedMergeEnv
+        if workers > 1:  # ... in `workers` processes (ldpd.sim.workers)
+            from ldpd.sim.workers import WorkerBatchedEnv
 
-        return BatchedMergeEnv(config, num_envs=num_envs, device=device, seed=seed)
+            env = WorkerBatchedEnv(config, num_envs=num_envs, workers=workers, device=device,
+                                   seed=seed)
+        else:
+            from ldpd.sim.batched import BatchedMergeEnv
+
+            env = BatchedMergeEnv(config, num_envs=num_envs, device=device, seed=seed)
+        if record and record.get("train_every"):  # batch index b records as worker b
+            from torchrl.envs import TransformedEnv
+
+            from ldpd.record.transform import RecordTransform
+
+            env = TransformedEnv(env, RecordTransform(
+                record["run_dir"], 0, record["train_every"], record.get("config", {}),
+                record.get("episodes_per_file", 1)))
+        return env
 
     def creator(worker: int):
         def create():

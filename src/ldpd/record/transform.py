@@ -5,11 +5,22 @@ Each env worker records its own episodes (every ``train_every``-th) to
 the trainer, and an episode that is not recorded costs one integer increment. Training episode
 k of worker w has id (w + 1) * 1 000 000 + k, so ids never clash with the evaluation episodes
 (0, 1, 2, ... in the order they were played).
+
+On the batched backend (one ``BatchedMergeEnv`` stepping B episodes) batch index b plays the
+part of worker ``worker + b``: its own episode counter, its own ``RunRecorder`` (prefix
+``train<worker + b>``, created on b's first reset), episodes started for the envs in a reset's
+``"_reset"`` mask, and ended with env b's metrics from the done step's ``("episode", ...)``
+entries (plus ``n_hv``, ``pet`` and ``all_exited``, as ``MergeEnv`` writes them).
 """
 
 from __future__ import annotations
 
+import numpy as np
 from torchrl.envs import Transform
+
+
+def _cpu(td):
+    return td if td.device is None or td.device.type == "cpu" else td.to("cpu")
 
 
 class RecordTransform(Transform):
@@ -22,6 +33,10 @@ class RecordTransform(Transform):
         self.recorder = None
         self.episode = -1
         self.recording = False
+        # batched backend: one of each per batch index (made on the first reset)
+        self.recorders: list | None = None
+        self.episodes: np.ndarray | None = None
+        self.recording_b: np.ndarray | None = None
 
     def _base(self):
         env = self.parent
@@ -29,18 +44,28 @@ class RecordTransform(Transform):
             env = env.base_env
         return env
 
+    @staticmethod
+    def _is_batched(base) -> bool:
+        return len(base.batch_size) > 0
+
+    def _new_recorder(self, worker: int, road: dict):
+        from .recorder import RunRecorder
+
+        rec = RunRecorder(self.run_dir, episodes_per_file=self.episodes_per_file,
+                          prefix=f"train{worker}")
+        rec.start_run(self.config, road)
+        return rec
+
     def _ensure(self):
         if self.recorder is None:
-            from .recorder import RunRecorder
-
-            self.recorder = RunRecorder(self.run_dir, episodes_per_file=self.episodes_per_file,
-                                        prefix=f"train{self.worker}")
-            self.recorder.start_run(self.config, self._base().env.spec_road.to_dict())
+            self.recorder = self._new_recorder(self.worker, self._base().env.spec_road.to_dict())
         return self.recorder
 
     def _reset(self, tensordict, tensordict_reset):
-        self.episode += 1
         base = self._base()
+        if self._is_batched(base):
+            return self._reset_batched(base, tensordict, tensordict_reset)
+        self.episode += 1
         rec = self._ensure()
         if self.episode % self.train_every:
             self.recording = False
@@ -51,6 +76,8 @@ class RecordTransform(Transform):
         return tensordict_reset
 
     def _step(self, tensordict, next_tensordict):
+        if self.recording_b is not None:
+            return self._step_batched(tensordict, next_tensordict)
         if not self.recording:
             return next_tensordict
         from ldpd.evaluation import make_frame
@@ -65,7 +92,75 @@ class RecordTransform(Transform):
             self.recording = False
         return next_tensordict
 
+    # ------------------------------------------------------------------ batched backend
+    def _reset_batched(self, base, tensordict, tensordict_reset):
+        B = base.batch_size[0]
+        if self.recorders is None:
+            self.recorders = [None] * B
+            self.episodes = np.full(B, -1, dtype=np.int64)
+            self.recording_b = np.zeros(B, dtype=bool)
+        envs = range(B)
+        if tensordict is not None and "_reset" in tensordict.keys():
+            envs = tensordict.get("_reset").reshape(-1).nonzero().reshape(-1).tolist()
+        road = None
+        for b in envs:
+            self.episodes[b] += 1
+            k = int(self.episodes[b])
+            w = self.worker + b
+            if self.recorders[b] is None:
+                road = road or base.spec_road.to_dict()
+                self.recorders[b] = self._new_recorder(w, road)
+            if k % self.train_every:
+                self.recording_b[b] = False
+                continue
+            self.recording_b[b] = self.recorders[b].start_episode((w + 1) * 1_000_000 + k, {
+                "phase": "train", "worker": w, "train_episode": k, "scenario": base.scenario,
+                "density": base.density, "n_cav": int(base.n_cav[b]), "n_hv": int(base.n_hv[b])})
+        return tensordict_reset
+
+    def _step_batched(self, tensordict, next_tensordict):
+        if not self.recording_b.any():
+            return next_tensordict
+        from ldpd.evaluation import make_frame
+        from ldpd.teacher.transform import batched_views
+
+        base = self._base()
+        views = batched_views(base)
+        td, nxt = _cpu(tensordict), _cpu(next_tensordict)
+        reward = nxt.get(("agents", "reward"))
+        done = nxt.get("done").reshape(-1)
+        for b in np.flatnonzero(self.recording_b).tolist():
+            rec = self.recorders[b]
+            # the teacher's text for the state this action was chosen in (TeacherTransform)
+            rec.log_step(make_frame(base.scene(b), td[b], reward[b], views[b].teacher_reasoning))
+            if bool(done[b]):
+                rec.end_episode(self._metrics(base, b, nxt.get("episode")))
+                self.recording_b[b] = False
+        return next_tensordict
+
+    @staticmethod
+    def _metrics(base, b: int, ep) -> dict:
+        """Env b's end-of-episode metrics, with MergeEnv's names and types (last_info)."""
+        from ldpd.sim import xp as X
+
+        m = {k: float(ep.get(k)[b]) for k in ep.keys()}
+        for k in ("success", "collision"):
+            if k in m:
+                m[k] = bool(m[k])
+        for k in ("n_cav", "steps"):
+            if k in m:
+                m[k] = int(round(m[k]))
+        n_cav = int(base.n_cav[b])
+        m["n_hv"] = int(base.n_hv[b])
+        m["pet"] = [float(p) for p in base.episode_pets(b)]
+        m["all_exited"] = bool(X.to_numpy(base.exited[b])[:n_cav].all())
+        return m
+
     def close(self):
         if self.recorder is not None:
             self.recorder.close()
             self.recorder = None
+        for b, rec in enumerate(self.recorders or []):
+            if rec is not None:
+                rec.close()
+                self.recorders[b] = None

@@ -27,8 +27,8 @@ Resets are TorchRL's partial resets: ``done`` lives at the root, [B, 1]; the Col
 those envs are re-spawned (the others keep their state).
 
 PET needs every frame's positions: each env records ``x`` and a lane code per frame (a
-``[B, 301, N]`` buffer) and ``ldpd.envs.metrics.merge_pet`` runs on CPU for an env when its
-episode ends (``pet=False`` skips it: ``avg_pet`` is then NaN).
+``[B, 301, N]`` buffer) and ``ldpd.envs.metrics.merge_pet_batch`` runs on CPU, once for all the
+envs whose episode ends at a step (``pet=False`` skips it: ``avg_pet`` is then NaN).
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ from torchrl.envs import EnvBase
 
 from ldpd.envs import config as C
 from ldpd.envs.merge import N_ACTIONS, OBS_FEATURES, STATE_FEATURES, MergeEnv
-from ldpd.envs.metrics import ABSENT, ELSEWHERE, ON_CONFLICT_LANE, ON_MERGE_LANE, merge_pet
+from ldpd.envs.metrics import (ABSENT, ELSEWHERE, ON_CONFLICT_LANE, ON_MERGE_LANE,
+                               merge_pet_batch)
 from ldpd.envs.road import road_spec
 from ldpd.envs.scene import CAV, HV, Scene
 
@@ -73,17 +74,25 @@ def spawn(cfg: dict, spec, seed: int) -> dict:
     n_hv = int(rng.integers(lo, hi + 1))
     slots = MergeEnv._allocate_slots(SimpleNamespace(cfg=cfg, spec_road=spec), n_cav, n_hv, rng)
     n = len(slots)
-    x, y, speed = np.zeros(n), np.zeros(n), np.zeros(n)
-    kind = np.zeros(n, dtype=np.int8)
-    for i, (k, lane_id, sx) in enumerate(slots):
+    # MergeEnv draws uniform(-noise, noise) then uniform(*initial_speed) per vehicle; a
+    # Generator's uniform(a, b) is a + (b - a) * random(), so one random(2n) call gives the
+    # same numbers.
+    u = rng.random(2 * n)
+    noise = cfg["spawn_noise"]
+    lo, hi = cfg["initial_speed"]
+    x0 = np.empty(n)
+    y = np.empty(n)
+    sx = np.empty(n)
+    kind = np.empty(n, dtype=np.int8)
+    for i, (k, lane_id, px) in enumerate(slots):
         lane = spec.lane(lane_id)
         if lane.kind != "straight":
             raise ValueError(f"spawn lane {lane_id!r} is not straight")
-        s = sx + rng.uniform(-cfg["spawn_noise"], cfg["spawn_noise"])
-        speed[i] = rng.uniform(*cfg["initial_speed"])
-        # StraightLane.position(s, 0) = start + s * (1, 0) + 0 * (-0, 1)
-        x[i], y[i] = lane.x0 + s, lane.y + 0.0
-        kind[i] = k
+        x0[i], y[i], sx[i], kind[i] = lane.x0, lane.y + 0.0, px, k
+    s = sx + (-noise + (noise - -noise) * u[0::2])
+    speed = lo + (hi - lo) * u[1::2]
+    # StraightLane.position(s, 0) = start + s * (1, 0) + 0 * (-0, 1)
+    x = x0 + s
     return {"n_cav": n_cav, "n_hv": n_hv, "x": x, "y": y, "speed": speed, "kind": kind}
 
 
@@ -92,7 +101,8 @@ class BatchedMergeEnv(EnvBase):
 
     def __init__(self, config: dict | None = None, num_envs: int = 1,
                  device: str | torch.device = "cpu", seed: int | None = None,
-                 array_backend: str = "auto", pet: bool = True, dtype=None):
+                 array_backend: str = "auto", pet: bool = True, dtype=None,
+                 env_offset: int = 0):
         if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
             raise C.ConfigError(f"num_envs={num_envs!r}: expected a positive integer")
         if array_backend not in ARRAY_BACKENDS:
@@ -100,21 +110,14 @@ class BatchedMergeEnv(EnvBase):
                                 f"{', '.join(ARRAY_BACKENDS)}")
         device = torch.device(device)
         super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self.cfg = cfg = C.validate_config(config)
-        self.spec_road = spec = road_spec(cfg)
-        self.B = B = num_envs
-        self.n_agents = A = C.max_agents(cfg)
-        self.n_per = N = C.max_vehicles(cfg)
-        self.n_state = N
-        self.k_obs = K = int(cfg["obs_vehicles"])
+        self._setup(config, num_envs, pet)
+        cfg, spec, B, A, N = self.cfg, self.spec_road, self.B, self.n_agents, self.n_per
+        # Index of this env's first episode slot in the seed scheme: a worker of
+        # ldpd.sim.workers stepping envs [offset, offset + B) plays their episodes.
+        self.env_offset = int(env_offset)
         if array_backend == "auto":
             array_backend = "numpy" if device.type == "cpu" else "torch"
         self.array_backend = array_backend
-        self.pet = bool(pet)
-        self.frames = cfg["simulation_frequency"] // cfg["policy_frequency"]
-        self.dt = 1.0 / cfg["simulation_frequency"]
-        self.horizon = int(round(cfg["duration"] * cfg["policy_frequency"]))
-        self.scenario, self.density = cfg["scenario"], cfg["density"]
         lt = P.lane_table(spec)
         self._ts = np.asarray(cfg["target_speeds"], dtype=float)
         st = self._empty_state(lt)
@@ -147,6 +150,20 @@ class BatchedMergeEnv(EnvBase):
         self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
         self._make_specs()
         self._reset_envs(np.arange(B), None)
+
+    def _setup(self, config, num_envs: int, pet: bool) -> None:
+        """The validated config and the sizes and timings derived from it."""
+        self.cfg = cfg = C.validate_config(config)
+        self.spec_road = road_spec(cfg)
+        self.B = num_envs
+        self.n_agents = C.max_agents(cfg)
+        self.n_per = self.n_state = C.max_vehicles(cfg)
+        self.k_obs = int(cfg["obs_vehicles"])
+        self.pet = bool(pet)
+        self.frames = cfg["simulation_frequency"] // cfg["policy_frequency"]
+        self.dt = 1.0 / cfg["simulation_frequency"]
+        self.horizon = int(round(cfg["duration"] * cfg["policy_frequency"]))
+        self.scenario, self.density = cfg["scenario"], cfg["density"]
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self):
@@ -206,7 +223,7 @@ class BatchedMergeEnv(EnvBase):
         if envs.size == 0:
             return
         if seeds is None:
-            seeds = episode_seed(self._seed, envs, self.counter[envs])
+            seeds = episode_seed(self._seed, envs + self.env_offset, self.counter[envs])
             self.counter[envs] += 1
         self.last_seed[envs] = seeds
         cfg, spec, lt = self.cfg, self.spec_road, self.st.lanes.h
@@ -434,10 +451,24 @@ class BatchedMergeEnv(EnvBase):
         ep["n_cav"] = xp.where(done, self.n_cav * 1.0, 0.0)
         ep["steps"] = xp.where(done, self.steps * 1.0, 0.0)
         pet = np.zeros(B)
-        for b in X.to_list(xp.flatnonzero(done)):
-            pet[b] = self.episode_pet(b)
+        d = X.to_numpy(xp.flatnonzero(done))
+        for b, vals in zip(d, self._pets(d)):
+            pet[b] = np.mean(vals) if vals else np.nan
         ep["avg_pet"] = xp.asarray(pet)
         return ep
+
+    def _pets(self, envs: np.ndarray) -> list[list[float]]:
+        """PET values of envs' episodes so far, all envs in one vectorised pass."""
+        if not self.pet or envs.size == 0:
+            return [[] for _ in envs]
+        nf = X.to_numpy(self.steps)[envs] * self.frames + 1
+        T = int(nf.max())
+        x = X.to_numpy(self.x_hist[self.xp.asarray(envs), :T])
+        code = X.to_numpy(self.code_hist[self.xp.asarray(envs), :T])
+        out = merge_pet_batch(self._tgrid[:T], np.nan_to_num(x, nan=-1e9), code,
+                              float(self.cfg["vehicle_length"]),
+                              (self.spec_road.merge_start, self.spec_road.merge_end), nf)
+        return [vals if n >= 2 else [] for vals, n in zip(out, nf)]
 
     def episode_pet(self, b: int) -> float:
         """avg PET (s) of env b's episode so far (NaN when none or ``pet=False``)."""
@@ -445,16 +476,7 @@ class BatchedMergeEnv(EnvBase):
         return float(np.mean(vals)) if vals else float("nan")
 
     def episode_pets(self, b: int) -> list[float]:
-        if not self.pet:
-            return []
-        nf = int(self.steps[b]) * self.frames + 1
-        if nf < 2:
-            return []
-        x = X.to_numpy(self.x_hist[b, :nf])
-        code = X.to_numpy(self.code_hist[b, :nf])
-        return merge_pet(self._tgrid[:nf], np.nan_to_num(x, nan=-1e9), code,
-                         float(self.cfg["vehicle_length"]),
-                         (self.spec_road.merge_start, self.spec_road.merge_end))
+        return self._pets(np.array([int(b)]))[0]
 
     # ------------------------------------------------------------------ TorchRL
     def _tt(self, a, dtype=None):
@@ -480,7 +502,9 @@ class BatchedMergeEnv(EnvBase):
              "episode": TensorDict(ep, batch_size=[B], device=self.device)},
             batch_size=[B], device=self.device)
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset_request(self, tensordict: TensorDictBase | None):
+        """(envs to reset, their episode seeds or None) from a reset tensordict: the
+        ``"_reset"`` mask (all envs without one) and optional ``"episode_seed"``."""
         B = self.B
         mask = np.ones(B, dtype=bool)
         seeds = None
@@ -490,7 +514,11 @@ class BatchedMergeEnv(EnvBase):
             if "episode_seed" in tensordict.keys():
                 seeds = tensordict.get("episode_seed").reshape(B).cpu().numpy().astype(np.int64)
         envs = np.flatnonzero(mask)
-        self._reset_envs(envs, None if seeds is None else seeds[envs])
+        return envs, None if seeds is None else seeds[envs]
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+        B = self.B
+        self._reset_envs(*self._reset_request(tensordict))
         td = self._obs_td()
         z = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
         for key in ("done", "terminated", "truncated"):
@@ -535,32 +563,51 @@ class BatchedMergeEnv(EnvBase):
         """Env ``b``'s physics state (numpy, present rows only), as SimState.from_env gives."""
         return P.SimState.from_scene(self.scene(b), remove_exited=bool(self.cfg["remove_exited"]))
 
-    def load_state(self, b: int, state: P.SimState) -> None:
-        """Put a single (numpy) SimState, e.g. ``SimState.from_env(merge_env)``, into env b:
-        its rows become b's first rows (CAV slots = the state's agent rows, which must be its
-        first rows, as MergeEnv orders them); per-episode counters are left as they are."""
+    def load_state(self, b: int, state: P.SimState, n_cav: int | None = None) -> None:
+        """Put a single (numpy) SimState, e.g. ``SimState.from_env(merge_env)``, into env b.
+
+        Rows follow this env's own layout: the vehicle with spawn index ``vid`` goes to row
+        ``vid`` (CAV slot i = vid i, then the HVs), so a CAV that left the road or crashed keeps
+        its slot. ``n_cav`` is the episode's CAV count (``MergeEnv.n_cav``); by default the
+        first HV's vid. The agents' alive and exited flags come from the state; the episode's
+        sums (reward, speed, collision, step) are left as they are."""
         n = state.n
-        if n > self.n_per:
-            raise ValueError(f"state has {n} vehicles, env slots {self.n_per}")
-        st, t, N, A = self.st, self.xp.asarray, self.n_per, self.n_agents
-        rows = t(b * N + np.arange(N))
-        pad = N - n
+        vid = X.to_numpy(state.vid).astype(np.int64)
+        N, A = self.n_per, self.n_agents
+        if n and (vid.min() < 0 or vid.max() >= N or np.unique(vid).size != n):
+            raise ValueError(f"state vids {vid.tolist()}: expected distinct spawn indices in "
+                             f"0..{N - 1} (this env has {N} vehicle slots)")
+        kind = X.to_numpy(state.kind)
+        if n_cav is None:
+            hv_v, cav_v = vid[kind != CAV], vid[kind == CAV]
+            n_cav = int(hv_v.min()) if hv_v.size else int(cav_v.max(initial=-1)) + 1
+        if (vid[kind == CAV] >= n_cav).any() or (vid[kind != CAV] < n_cav).any():
+            raise ValueError(f"state vids {vid.tolist()} do not fit n_cav={n_cav}: CAVs come "
+                             "first in spawn order")
+        st, t = self.st, self.xp.asarray
+        rows = b * N + np.arange(N)
         for name in P._ARRAYS:
             if name == "agent_vehicle":
                 continue
             a = X.to_numpy(getattr(state, name))
-            fill = np.zeros((pad,) + a.shape[1:], dtype=a.dtype)
+            full = np.zeros((N,) + a.shape[1:], dtype=a.dtype)
             if name in ("length", "width"):
-                fill[:] = self.cfg["vehicle_" + name]
+                full[:] = self.cfg["vehicle_" + name]
             elif name == "vid":
-                fill[:] = np.arange(n, N)  # unused rows keep ids of their own
-            getattr(st, name)[rows] = t(np.concatenate([a, fill]))
-        st.present[rows[n:]] = False
+                full[:] = np.arange(N)
+            elif name == "kind":
+                full[:] = np.where(np.arange(N) < n_cav, CAV, HV)
+            full[vid] = a
+            getattr(st, name)[t(rows)] = t(full)
+        pres = np.zeros(N, dtype=bool)
+        pres[vid] = X.to_numpy(state.present)
+        st.present[t(rows)] = t(pres)
         av = X.to_numpy(state.agent_vehicle)
-        st.agent_vehicle[t(b * A + np.arange(A))] = t(np.where(av >= 0, b * N + av, -1))
-        ncav = int((X.to_numpy(state.kind) == CAV).sum())
-        self.n_cav[b] = ncav
+        slot_row = np.where(av >= 0, vid[np.clip(av, 0, None)] if n else -1, -1)
+        st.agent_vehicle[t(b * A + np.arange(A))] = t(np.where(slot_row >= 0, b * N + slot_row, -1))
+        self.n_cav[b] = n_cav
         self.alive[b] = t(av >= 0)
+        # a CAV slot whose vehicle is not on the road any more has left it (MergeEnv._exited)
+        self.exited[b] = t((np.arange(A) < n_cav) & ~pres[:A])
         col = np.arange(N)
-        srow = np.where(col < ncav, col, A + col - ncav)
-        self.state_row[b] = t(np.where(col < n, srow, -1))
+        self.state_row[b] = t(np.where(col < n_cav, col, A + col - n_cav))

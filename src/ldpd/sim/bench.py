@@ -6,6 +6,7 @@ Scenario 2, hard, ``terminate_on="never"`` (the scene stays full), random valid 
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -22,11 +23,17 @@ def random_valid(rng: np.random.Generator, mask: np.ndarray) -> np.ndarray:
 
 def batched_steps_per_s(config: dict, num_envs: int, steps: int, seed: int = 0,
                         array_backend: str = "auto", device: str = "cpu", pet: bool = True,
-                        torchrl: bool = False) -> float:
+                        torchrl: bool = False, workers: int = 1) -> float:
     from ldpd.sim.batched import BatchedMergeEnv
 
-    env = BatchedMergeEnv(config, num_envs=num_envs, seed=seed, device=device,
-                          array_backend=array_backend, pet=pet)
+    if workers > 1:  # ldpd.sim.workers: TorchRL interface only
+        from ldpd.sim.workers import WorkerBatchedEnv
+
+        env = WorkerBatchedEnv(config, num_envs=num_envs, workers=workers, seed=seed, pet=pet)
+        torchrl = True
+    else:
+        env = BatchedMergeEnv(config, num_envs=num_envs, seed=seed, device=device,
+                              array_backend=array_backend, pet=pet)
     rng = np.random.default_rng(seed)
     if torchrl:  # through TorchRL's step_and_maybe_reset, as a Collector drives it
         td = env.reset()
@@ -35,7 +42,9 @@ def batched_steps_per_s(config: dict, num_envs: int, steps: int, seed: int = 0,
             m = td["agents", "action_mask"].cpu().numpy()
             td["agents", "action"] = torch.from_numpy(random_valid(rng, m)).to(device)
             _, td = env.step_and_maybe_reset(td)
-        return steps * num_envs / (time.perf_counter() - t0)
+        sps = steps * num_envs / (time.perf_counter() - t0)
+        env.close()
+        return sps
     t0 = time.perf_counter()
     for _ in range(steps):
         m = np.asarray(env.action_masks()) if env.xp is np else env.action_masks().cpu().numpy()
@@ -51,29 +60,50 @@ def batched_steps_per_s(config: dict, num_envs: int, steps: int, seed: int = 0,
 
 @section("batched")
 def bench_batched(args) -> None:
-    base = {"scenario": 2, "density": "hard", "terminate_on": "never"}
     n = max(1, args.steps)
+    cores = os.cpu_count() or 1
+    # One intra-op thread, as the trainer runs (threads=1): idle torch threads spinning in
+    # this process would take a core from the workers.
+    torch.set_num_threads(1)
+    base = {"scenario": 2, "density": "hard", "terminate_on": "never"}
     ref = gym_steps_per_s(base, min(n, 600))
-    print("== batched backend (ldpd.sim.batched): scenario 2, hard, random valid actions ==")
-    print(f"{'path':<58}{'decisions/s':>12}{'x highway':>11}")
-    print(f"{'highway backend (MergeEnv, one core)':<58}{ref:>12.1f}{1.0:>11.2f}")
+    print("== batched backend (ldpd.sim.batched): scenario 2, hard, random valid actions, "
+          "terminate_on=never (the scene stays full) ==")
+    print(f"{'path':<62}{'decisions/s':>12}{'x highway':>11}")
+    print(f"{'highway backend (MergeEnv, one process)':<62}{ref:>12.1f}{1.0:>11.2f}")
     budget = 400 * 1024  # env-steps per measurement, split over the batch
     for B in (1, 64, 256, 1024):
         steps = max(20, min(n, budget // B))
         for backend in ("numpy", "torch"):
             sps = batched_steps_per_s(base, B, steps, array_backend=backend)
             label = f"batched B={B}, {backend} arrays ({steps} steps)"
-            print(f"{label:<58}{sps:>12.1f}{sps / ref:>11.1f}")
+            print(f"{label:<62}{sps:>12.1f}{sps / ref:>11.1f}")
     B = 1024
-    sps = batched_steps_per_s(base, B, 40, torchrl=True)
-    print(f"{'batched B=1024, numpy arrays, TorchRL step_and_maybe_reset':<58}{sps:>12.1f}"
-          f"{sps / ref:>11.1f}")
-    sps = batched_steps_per_s(base, B, 40, pet=False)
-    print(f"{'batched B=1024, numpy arrays, pet=False':<58}{sps:>12.1f}{sps / ref:>11.1f}")
+    rows = [("batched B=1024, TorchRL step_and_maybe_reset (one process)", {"torchrl": True}),
+            ("batched B=1024, pet=False (one process)", {"pet": False})]
+    if cores > 1:
+        rows.append((f"batched B=1024, env.workers={min(cores, 2)} (TorchRL interface)",
+                     {"workers": min(cores, 2)}))
+    best = 0.0
+    for label, kw in rows:
+        sps = batched_steps_per_s(base, B, 60, **kw)
+        best = max(best, sps) if "pet" not in kw else best
+        print(f"{label:<62}{sps:>12.1f}{sps / ref:>11.1f}")
+    # The paper's termination: random drivers crash within ~10 steps, so about a tenth of the
+    # envs reset (and compute PET) at every step.
+    paper = {"scenario": 2, "density": "hard"}
+    ref2 = gym_steps_per_s(paper, min(n, 600))
+    print("-- the same with terminate_on=cav_crash (the default): short episodes, resets --")
+    print(f"{'highway backend (MergeEnv, one process)':<62}{ref2:>12.1f}{1.0:>11.2f}")
+    for label, kw in [("batched B=1024, TorchRL step_and_maybe_reset (one process)",
+                       {"torchrl": True})] + ([(f"batched B=1024, env.workers={min(cores, 2)}",
+                                                {"workers": min(cores, 2)})] if cores > 1 else []):
+        sps = batched_steps_per_s(paper, B, 60, **kw)
+        print(f"{label:<62}{sps:>12.1f}{sps / ref2:>11.1f}")
     if torch.cuda.is_available():
         for B in (1024, 8192):
             sps = batched_steps_per_s(base, B, 40, array_backend="torch", device="cuda")
-            print(f"{f'batched B={B}, torch arrays on cuda':<58}{sps:>12.1f}{sps / ref:>11.1f}")
+            print(f"{f'batched B={B}, torch arrays on cuda':<62}{sps:>12.1f}{sps / ref:>11.1f}")
     frames = 20_000 * 100
     print(f"paper budget (20 000 episodes x 100 decisions = {frames:,} env-steps) at "
-          f"{sps:,.0f}/s: {frames / sps / 60:.1f} min of simulation per run")
+          f"{best:,.0f}/s: {frames / best / 60:.1f} min of simulation per run")

@@ -267,10 +267,32 @@ def closest_lane(lt: LaneTable, x, y, heading) -> np.ndarray:
     ``distance_with_heading`` over the lanes in graph order (first minimum wins)."""
     xp = lt.xp
     s, r = lt.local(x, y)
-    ang = xp.abs(wrap_to_pi(heading - lt.heading_at(s)))
-    L = lt.length[:, None]
-    d = xp.abs(r) + xp.maximum(s - L, 0) + xp.maximum(0 - s, 0) + 1.0 * ang
-    return lt.graph_order[xp.argmin(d[lt.graph_order], axis=0)]
+    if x.shape[0] <= 256:  # small states: dense formulas
+        ang = xp.abs(wrap_to_pi(heading - lt.heading_at(s)))
+        L = lt.length[:, None]
+        d = xp.abs(r) + xp.maximum(s - L, 0) + xp.maximum(0 - s, 0) + 1.0 * ang
+        return lt.graph_order[xp.argmin(d[lt.graph_order], axis=0)]
+    # Large (batched) states: a straight lane's heading is 0, so its angle term is the same
+    # |wrap(heading)| for every straight lane; only the sine lanes need their own. The argmin
+    # over the few lanes is a running comparison (first minimum wins, as argmin).
+    h = lt.h
+    ang0 = xp.abs(wrap_to_pi(heading))
+    best = best_d = None
+    for row in h.graph_order.tolist():
+        sr = s[row]
+        if h.sine[row]:
+            a = xp.abs(wrap_to_pi(heading - lt.heading_at(sr, xp.full(sr.shape, row))))
+        else:
+            a = ang0
+        d = xp.abs(r[row]) + xp.maximum(sr - float(h.length[row]), 0) \
+            + xp.maximum(0 - sr, 0) + 1.0 * a
+        if best is None:
+            best, best_d = xp.full(sr.shape, row, dtype=np.int64), d
+        else:
+            better = d < best_d
+            best = xp.where(better, row, best)
+            best_d = xp.where(better, d, best_d)
+    return best
 
 
 def lane_distance_l1(lt: LaneTable, lane: int, px, py):
@@ -818,11 +840,17 @@ def _act_inplace(st: SimState) -> None:
     st.acceleration[cav] = KP_A * (st.target_speed[cav] - st.speed[cav])
     h = xp.flatnonzero(hv_act)
     if h.shape[0]:
+        # IDM to the front vehicle of the current lane, and while changing lanes the minimum
+        # with the target lane's (the second search only for the HVs that are changing).
         lh, th = st.lane[h], st.target_lane[h]
-        hh = xp.concatenate([h, h])
-        front, _ = ctx.neigh(hh, xp.concatenate([lh, th]), rear=False)
-        acc = _idm(st, ctx, hh, front).reshape(2, -1)
-        acc = xp.where(lh != th, xp.minimum(acc[0], acc[1]), acc[0])
+        chg = xp.flatnonzero(lh != th)
+        hc = h[chg]
+        hh = xp.concatenate([h, hc])
+        front, _ = ctx.neigh(hh, xp.concatenate([lh, th[chg]]), rear=False)
+        acc_all = _idm(st, ctx, hh, front)
+        n = h.shape[0]
+        acc = X.copy(acc_all[:n])
+        acc[chg] = xp.minimum(acc[chg], acc_all[n:])
         st.acceleration[h] = xp.clip(acc, -hp.ACC_MAX, hp.ACC_MAX)
 
 
@@ -852,16 +880,23 @@ def _sat(pa: np.ndarray, pb: np.ndarray, da: np.ndarray, db: np.ndarray):
     xp = ns(pa)
     P = pa.shape[0]
     pts = xp.concatenate([pa, pb], axis=1)  # [P, 8, 2]: a's corners then b's
-    e = pts[:, _EDGE_END] - pts  # edges p1 -> p2, a then b
-    normal = xp.stack([-e[..., 1], e[..., 0]], axis=2)  # [P, 8, 2]
-    normal /= xp.sqrt((normal * normal).sum(axis=2, keepdims=True))
-    proj = (normal @ pts.swapaxes(1, 2)).reshape(P, 8, 2, 4)  # [P, axis, polygon, corner]
-    mn, mx = xp.amin(proj, axis=3), xp.amax(proj, axis=3)
-    min_a, max_a, min_b, max_b = mn[..., 0], mx[..., 0], mn[..., 1], mx[..., 1]
+    px, py = pts[..., 0], pts[..., 1]  # [P, 8]
+    # Edge normals p1 -> p2 (a's edges then b's). Component arrays and pairwise min/max
+    # instead of tiny matmuls and reductions over axes of 2 or 4: numpy's per-call overhead
+    # dominates at these shapes (about 2x faster for a few thousand pairs).
+    nx = -(py[:, _EDGE_END] - py)
+    ny = px[:, _EDGE_END] - px
+    nrm = xp.sqrt(nx * nx + ny * ny)
+    nx, ny = nx / nrm, ny / nrm
+    proj = px[:, :, None] * nx[:, None, :] + py[:, :, None] * ny[:, None, :]  # [P, corner, axis]
+    c = [proj[:, k] for k in range(8)]  # contiguous [P, axis] per corner
+    lo, hi = xp.minimum, xp.maximum
+    min_a, max_a = lo(lo(c[0], c[1]), lo(c[2], c[3])), hi(hi(c[0], c[1]), hi(c[2], c[3]))
+    min_b, max_b = lo(lo(c[4], c[5]), lo(c[6], c[7])), hi(hi(c[4], c[5]), hi(c[6], c[7]))
     static = xp.where(min_a < min_b, min_b - max_a, min_a - max_b)
     intersecting = (static <= 0).all(axis=1)
-    vp = normal @ (da - db)[:, :, None]  # [P, 8, 1]
-    vp = vp[..., 0]
+    rd = da - db
+    vp = nx * rd[:, 0:1] + ny * rd[:, 1:2]  # [P, 8]
     neg = vp < 0
     min_a2 = xp.where(neg, min_a + vp, min_a)
     max_a2 = xp.where(neg, max_a, max_a + vp)
@@ -869,10 +904,10 @@ def _sat(pa: np.ndarray, pb: np.ndarray, da: np.ndarray, db: np.ndarray):
     will = (dist <= 0).all(axis=1)
     ar = xp.arange(P)
     k = xp.argmin(xp.abs(dist), axis=1)
-    nk = normal[ar, k]
+    nkx, nky = nx[ar, k], ny[ar, k]
     dc = (pa.sum(axis=1) - pb.sum(axis=1)) * 0.25  # centre difference (sign only)
-    sign = xp.where((dc * nk).sum(axis=1) > 0, 1.0, -1.0)
-    translation = (xp.abs(dist[ar, k]) * sign)[:, None] * nk
+    mag = xp.abs(dist[ar, k]) * xp.where(dc[:, 0] * nkx + dc[:, 1] * nky > 0, 1.0, -1.0)
+    translation = xp.stack([mag * nkx, mag * nky], axis=1)
     return intersecting, will, translation
 
 
@@ -889,15 +924,6 @@ def _pairs(B: int, N: int, M_obj: int):
     ga = (a[None, :] + off).reshape(-1)
     gb = np.where(b[None, :] < N, b[None, :] + off, B * N + (b[None, :] - N)).reshape(-1)
     return ga, gb
-
-
-@functools.lru_cache(maxsize=64)
-def _upper(N: int, M_obj: int) -> np.ndarray:
-    """[N, N + M_obj] bool: the pairs (i, j > i) and (i, object) of ``Road.step``."""
-    out = np.zeros((N, N + M_obj), dtype=bool)
-    out[:, :N] = np.triu(np.ones((N, N), dtype=bool), 1)
-    out[:, N:] = True
-    return out
 
 
 def _step_inplace(st: SimState, dt: float) -> None:
@@ -967,20 +993,23 @@ def _collisions(st: SimState, dt: float) -> None:
 
     # Broad phase on [B, N, K] (i, then j > i among the vehicles, then the objects): row-major
     # order of its nonzero entries is Road.step's pair order.
-    bx, by, bd = blocked(ox, None), blocked(oy, None), blocked(half_diag, None)
+    bx = blocked(ox, None)
     bp = blocked(st.present, True)
-    dx = bx[:, None, :] - bx[:, :N, None]
-    upper = _cached(xp, _upper, N, Mo)
+    # The block-local pairs of Road.step, in its order: (i, j > i), then (i, object).
+    pi, pj = _cached(xp, _pairs, 1, N, Mo)
     # Pre-filter on |dx| against an upper bound of the reach (the norm is >= |dx|), then the
     # exact test of RoadObject._is_colliding on the survivors:
     # norm > (diag_a + diag_b) / 2 + speed_a * dt -> no collision
     bound = float(half_diag.max()) * 2 + max(float(st.speed.max()), 0.0) * dt + 1.0
-    cand = upper & (xp.abs(dx) <= bound) & bp[:, :N, None] & bp[:, None, :]
-    flat = xp.flatnonzero(cand)
+    dx = bx[:, pj] - bx[:, pi]  # [B, pairs]
+    flat = xp.flatnonzero(xp.abs(dx) <= bound)  # row-major: Road.step's pair order per block
     if flat.shape[0] == 0:
         return
-    blk, rem = flat // (N * (N + Mo)), flat % (N * (N + Mo))
-    li, lj = rem // (N + Mo), rem % (N + Mo)
+    npair = pi.shape[0]
+    blk, k = flat // npair, flat % npair
+    li, lj = pi[k], pj[k]
+    ok = bp[blk, li] & bp[blk, lj]
+    blk, li, lj = blk[ok], li[ok], lj[ok]
     a = blk * N + li
     b = xp.where(lj < N, blk * N + lj, BN + (lj - N))
     ddx, ddy = ox[b] - ox[a], oy[b] - oy[a]
@@ -996,7 +1025,10 @@ def _resolve(st: SimState, ox, oy, ol, ow, a, b, dt: float) -> None:
     xp = st.xp
     Mo = st.obj_x.shape[0]
     BN = st.n
-    used = xp.unique(xp.concatenate([a, b]))
+    used = xp.zeros(ox.shape[0], dtype=bool)  # a mask, not unique(): no sort
+    used[a] = True
+    used[b] = True
+    used = xp.flatnonzero(used)
     oh = xp.concatenate([st.heading, st.obj_heading])
     ov = xp.concatenate([st.speed, xp.zeros(Mo)])
     poly = xp.zeros((ox.shape[0], 4, 2))

@@ -20,7 +20,9 @@ the KL term. With ``safety_check=true`` the students' own actions go through the
 too (the paper lets students use the teacher's tools while exploring).
 
 The teacher needs the full scene, so it runs where the envs are: in-process (one env, or a
-``SerialEnv`` of several, which ``attach_teacher`` makes instead of a ``ParallelEnv``).
+``SerialEnv`` of several, which ``attach_teacher`` makes instead of a ``ParallelEnv``, or the
+batched backend's one ``BatchedMergeEnv``, whose env ``b`` it reads through
+``BatchedEnvView(env, b)``).
 """
 
 from __future__ import annotations
@@ -40,23 +42,58 @@ KEYS = {
 }
 
 
+class BatchedEnvView:
+    """Env ``index`` of a batched env (``ldpd.sim.batched.BatchedMergeEnv``) as the teacher and
+    the recorder see a single env: ``scene()`` and a settable ``teacher_reasoning``."""
+
+    __slots__ = ("env", "index", "teacher_reasoning")
+
+    def __init__(self, env, index: int):
+        self.env, self.index = env, int(index)
+        self.teacher_reasoning = None
+
+    def scene(self):
+        return self.env.scene(self.index)
+
+    def __repr__(self) -> str:
+        return f"BatchedEnvView({type(self.env).__name__}, {self.index})"
+
+
+def unwrap_env(env):
+    """The env under any TransformedEnv layers."""
+    while isinstance(env, TransformedEnv):
+        env = env.base_env
+    return env
+
+
+def batched_views(env) -> list[BatchedEnvView]:
+    """One view per batch index of a ``BatchedMergeEnv`` (possibly under transforms), cached on
+    the env: the teacher transform, the executor and the recorder share the same objects."""
+    base = unwrap_env(env)
+    views = base.__dict__.get("_ldpd_env_views")
+    if views is None or len(views) != base.batch_size[0]:
+        views = [BatchedEnvView(base, b) for b in range(base.batch_size[0])]
+        base.__dict__["_ldpd_env_views"] = views
+    return views
+
+
 def _sub_envs(env) -> list:
-    """The MergeTorchEnvs under env, in batch order (unwrapping transforms and a SerialEnv;
-    a batched env's getattr forwards to its workers, so check for it first)."""
+    """The per-env objects under env, in batch order: MergeTorchEnvs (unwrapping transforms and
+    a SerialEnv; a SerialEnv's getattr forwards to its workers, so check for it first), or one
+    ``BatchedEnvView`` per batch index of a ``BatchedMergeEnv``. Each has ``scene()`` and a
+    settable ``teacher_reasoning`` (read by the recorder)."""
     from ldpd.envs.torchrl_env import MergeTorchEnv
+    from ldpd.sim.batched import BatchedMergeEnv
 
-    def unwrap(e):
-        while isinstance(e, TransformedEnv):
-            e = e.base_env
-        return e
-
-    base = unwrap(env)
+    base = unwrap_env(env)
     if isinstance(base, MergeTorchEnv):
         return [base]
+    if isinstance(base, BatchedMergeEnv):
+        return batched_views(base)
     envs = base.__dict__.get("_envs")
     if envs is None:
         raise TypeError(f"the teacher needs in-process ldpd envs, got {type(base).__name__}")
-    return [unwrap(e) for e in envs]
+    return [unwrap_env(e) for e in envs]
 
 
 class TeacherTransform(Transform):
@@ -137,7 +174,9 @@ def make_teacher(teacher_cfg):
 
 
 def attach_teacher(env, teacher_cfg) -> TransformedEnv:
-    """Wrap ``env`` (a MergeTorchEnv or a SerialEnv of them) with the teacher transform."""
+    """Wrap ``env`` (a MergeTorchEnv, a SerialEnv of them, or a BatchedMergeEnv, each possibly
+    under transforms) with the teacher transform. A ParallelEnv is remade as a SerialEnv; a
+    batched env is in-process already and kept as it is."""
     from torchrl.envs import ParallelEnv, SerialEnv
 
     if isinstance(env, ParallelEnv):
@@ -202,8 +241,8 @@ class TeacherExecutor(TensorDictModuleBase):
 
     def _shield(self, td: TensorDictBase) -> torch.Tensor:
         actions = td.get(("agents", "action"))
-        flat = actions.reshape(-1, actions.shape[-1]).clone()
-        for i, sub in enumerate(_sub_envs(self.env)):
+        flat = actions.reshape(-1, actions.shape[-1]).cpu().clone()
+        for i, sub in enumerate(_sub_envs(self.env)):  # one per env of the batch
             res = self.checker.check(sub.scene(), flat[i].numpy())
             flat[i] = torch.as_tensor(res.actions, dtype=torch.int64)
-        return flat.reshape(actions.shape)
+        return flat.reshape(actions.shape).to(actions.device)

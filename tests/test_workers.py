@@ -218,3 +218,17 @@ def test_a_dead_worker_is_a_clear_error():
             env.step(td)
     finally:
         env.close()
+
+
+def test_scenes_of_several_envs_in_one_call_per_worker():
+    one = BatchedMergeEnv(CFG, num_envs=5, seed=2)
+    many = WorkerBatchedEnv(CFG, num_envs=5, workers=2, seed=2)
+    try:
+        order = [4, 0, 3, 1]  # across both workers, out of order
+        for a, b in zip(one.scenes(order), many.scenes(order)):
+            assert np.array_equal(a.x, b.x) and np.array_equal(a.vid, b.vid)
+        assert [s.step for s in many.scenes([])] == []
+        with pytest.raises(IndexError, match="out of range 0..4"):
+            many.scenes([5])
+    finally:
+        many.close()

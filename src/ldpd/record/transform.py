@@ -129,10 +129,11 @@ class RecordTransform(Transform):
         td, nxt = _cpu(tensordict), _cpu(next_tensordict)
         reward = nxt.get(("agents", "reward"))
         done = nxt.get("done").reshape(-1)
-        for b in np.flatnonzero(self.recording_b).tolist():
+        envs = np.flatnonzero(self.recording_b).tolist()
+        for b, scene in zip(envs, base.scenes(envs)):  # one message per worker (env.workers)
             rec = self.recorders[b]
             # the teacher's text for the state this action was chosen in (TeacherTransform)
-            rec.log_step(make_frame(base.scene(b), td[b], reward[b], views[b].teacher_reasoning))
+            rec.log_step(make_frame(scene, td[b], reward[b], views[b].teacher_reasoning))
             if bool(done[b]):
                 rec.end_episode(self._metrics(base, b, nxt.get("episode")))
                 self.recording_b[b] = False

@@ -559,6 +559,10 @@ class BatchedMergeEnv(EnvBase):
             target_speeds=self._ts.copy(), hv_params=dict(self.cfg["hv_params"]),
             impact=imp.reshape(-1, 2), dt=self.dt, frames=self.frames)
 
+    def scenes(self, envs) -> list[Scene]:
+        """``scene(b)`` for each b of envs (one message per worker under ``env.workers``)."""
+        return [self.scene(b) for b in envs]
+
     def sim_state(self, b: int = 0) -> P.SimState:
         """Env ``b``'s physics state (numpy, present rows only), as SimState.from_env gives."""
         return P.SimState.from_scene(self.scene(b), remove_exited=bool(self.cfg["remove_exited"]))

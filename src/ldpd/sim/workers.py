@@ -197,6 +197,18 @@ class WorkerBatchedEnv(BatchedMergeEnv):
     def scene(self, b: int = 0):
         return self._call(b, "scene")
 
+    def scenes(self, envs) -> list:
+        envs = np.asarray([int(b) for b in envs], dtype=np.int64)
+        if envs.size and (envs.min() < 0 or envs.max() >= self.B):
+            raise IndexError(f"env indices {envs.tolist()} out of range 0..{self.B - 1}")
+        workers = sorted(set(self._owner[envs].tolist()))
+        local = {w: (envs[self._owner[envs] == w] - int(self.offsets[w])).tolist()
+                 for w in workers}
+        got = dict(zip(workers, self._send(workers, "call", lambda w: ("scenes", (local[w],)),
+                                           what="scenes")))
+        it = {w: iter(v) for w, v in got.items()}
+        return [next(it[int(self._owner[b])]) for b in envs]
+
     # sim_state: BatchedMergeEnv's (from scene(b)), here in the parent.
 
     def load_state(self, b: int, state, n_cav: int | None = None) -> None:

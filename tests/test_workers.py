@@ -232,3 +232,23 @@ def test_scenes_of_several_envs_in_one_call_per_worker():
             many.scenes([5])
     finally:
         many.close()
+
+
+def test_workers_leave_ctrl_c_to_the_parent():
+    """SIGINT (Ctrl-C reaches the whole process group) does not kill the workers: the parent
+    decides, e.g. the trainer saves its checkpoint and closes the env."""
+    import os
+    import signal
+    import time
+
+    env = WorkerBatchedEnv(CFG, num_envs=4, workers=2, seed=0)
+    try:
+        td = env.reset()
+        for p in env._procs:
+            os.kill(p.pid, signal.SIGINT)
+        time.sleep(0.3)
+        assert all(p.is_alive() for p in env._procs)
+        td["agents", "action"] = torch.ones(4, env.n_agents, dtype=torch.int64)
+        assert env.step(td)["next", "agents", "observation"].shape[0] == 4
+    finally:
+        env.close()

@@ -21,6 +21,7 @@ naming the worker and the call.
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 import traceback
 from types import SimpleNamespace
 
@@ -56,6 +57,8 @@ def _shared(ctx, dtype, shape) -> np.ndarray:
 
 
 def _worker(conn, config, n, offset, seed, pet, bufs):
+    # Ctrl-C reaches the whole process group: let the parent handle it (and close us).
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     torch.set_num_threads(1)
     sl = slice(offset, offset + n)
     try:
@@ -83,7 +86,7 @@ def _worker(conn, config, n, offset, seed, pet, bufs):
     while True:
         try:
             cmd, arg = conn.recv()
-        except (EOFError, KeyboardInterrupt):
+        except EOFError:  # the parent has gone
             return
         try:
             if cmd == "step":

@@ -6,7 +6,7 @@ STAMP := $(VENV)/.ldpd-installed
 export LITELLM_LOCAL_MODEL_COST_MAP := True
 export OMP_NUM_THREADS ?= 1
 
-.PHONY: install run test bench fidelity clean
+.PHONY: install run test bench fidelity device-check clean
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -31,6 +31,10 @@ bench: $(STAMP)
 
 fidelity: $(STAMP)
 	$(BIN)/python -m ldpd.fidelity
+
+# The batched backend on a GPU: torch-on-GPU vs numpy equality, then decisions/s (minutes).
+device-check: $(STAMP)
+	$(BIN)/python -m ldpd.sim.devicecheck --device cuda
 
 clean:
 	rm -rf $(VENV) outputs multirun

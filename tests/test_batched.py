@@ -180,3 +180,20 @@ def test_load_state_keeps_slots_when_an_earlier_cav_is_gone():
         if found == 3:
             break
     assert found == 3
+
+
+def test_device_check_runs_and_agrees_on_the_cpu(tmp_path):
+    """The prepared GPU script (make device-check), run with --device cpu at small sizes:
+    torch arrays agree with numpy and the JSON carries a ratio for every size."""
+    import json
+
+    from ldpd.sim import devicecheck
+
+    out = tmp_path / "dc.json"
+    devicecheck.main(["--device", "cpu", "--sizes", "16", "--steps", "3", "--out", str(out)])
+    res = json.loads(out.read_text())
+    assert res["equality"]["equal"] and res["equality"]["max_dx"] < 1e-9
+    assert [r["path"] for r in res["speed"]][-1] == "batched B=16, torch on cpu"
+    assert all(r["decisions_per_s"] > 0 and r["x_highway"] > 0 for r in res["speed"])
+    with pytest.raises(SystemExit, match="--sizes='x'"):
+        devicecheck.main(["--device", "cpu", "--sizes", "x"])

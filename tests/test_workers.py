@@ -252,3 +252,4 @@ def test_workers_leave_ctrl_c_to_the_parent():
         assert env.step(td)["next", "agents", "observation"].shape[0] == 4
     finally:
         env.close()
+

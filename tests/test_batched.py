@@ -197,3 +197,26 @@ def test_device_check_runs_and_agrees_on_the_cpu(tmp_path):
     assert all(r["decisions_per_s"] > 0 and r["x_highway"] > 0 for r in res["speed"])
     with pytest.raises(SystemExit, match="--sizes='x'"):
         devicecheck.main(["--device", "cpu", "--sizes", "x"])
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_partial_reset_outputs_equal_a_full_recomputation(backend):
+    """A partial reset recomputes the reset envs' observation, mask and state only (the others
+    come from the last step): after every reset they equal the whole batch computed afresh."""
+    cfg = {"scenario": 1, "density": "hard"}  # default termination: resets most steps
+    env = BatchedMergeEnv(cfg, num_envs=12, seed=4, array_backend=backend)
+    rng = np.random.default_rng(1)
+    td = env.reset()
+    partial = 0
+    for _ in range(40):
+        m = td["agents", "action_mask"].numpy()
+        td["agents", "action"] = torch.from_numpy(_valid(rng, m.reshape(-1, 5)).reshape(12, -1))
+        out, td = env.step_and_maybe_reset(td)
+        n_done = int(out["next", "done"].sum())
+        partial += 0 < n_done < 12
+        full = [a.cpu().numpy() if torch.is_tensor(a) else np.asarray(a)
+                for a in (env.observation(), env.action_masks(), env.global_state())]
+        assert np.array_equal(td["agents", "observation"].numpy(), full[0].astype(np.float32))
+        assert np.array_equal(td["agents", "action_mask"].numpy(), full[1])
+        assert np.array_equal(td["state"].numpy(), full[2].astype(np.float32))
+    assert partial >= 5

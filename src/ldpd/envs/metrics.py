@@ -131,7 +131,10 @@ def merge_pet(t: np.ndarray, x: np.ndarray, lane: np.ndarray, length: float,
     ON_MERGE_LANE, ELSEWHERE, ABSENT. (One episode of :func:`merge_pet_batch`.)
     """
     x = np.asarray(x, dtype=float)
-    if x.shape[0] == 0 or x.ndim != 2:
+    if x.ndim != 2 or np.shape(lane) != x.shape:
+        raise ValueError(f"merge_pet: x and lane must be [T, N] of one shape, got "
+                         f"{list(x.shape)} and {list(np.shape(lane))}")
+    if x.shape[0] == 0:
         return []
     return merge_pet_batch(t, x[None], np.asarray(lane)[None], length, zone)[0]
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 import numpy as np
 from torchrl.envs import Transform
 
+from ldpd.sim import xp as X
+
 
 def _cpu(td):
     return td if td.device is None or td.device.type == "cpu" else td.to("cpu")
@@ -102,7 +104,7 @@ class RecordTransform(Transform):
         envs = range(B)
         if tensordict is not None and "_reset" in tensordict.keys():
             envs = tensordict.get("_reset").reshape(-1).nonzero().reshape(-1).tolist()
-        road = None
+        road = counts = None
         for b in envs:
             self.episodes[b] += 1
             k = int(self.episodes[b])
@@ -113,9 +115,11 @@ class RecordTransform(Transform):
             if k % self.train_every:
                 self.recording_b[b] = False
                 continue
+            if counts is None:  # once per reset (under env.workers each is a message)
+                counts = (X.to_numpy(base.n_cav), X.to_numpy(base.n_hv))
             self.recording_b[b] = self.recorders[b].start_episode((w + 1) * 1_000_000 + k, {
                 "phase": "train", "worker": w, "train_episode": k, "scenario": base.scenario,
-                "density": base.density, "n_cav": int(base.n_cav[b]), "n_hv": int(base.n_hv[b])})
+                "density": base.density, "n_cav": int(counts[0][b]), "n_hv": int(counts[1][b])})
         return tensordict_reset
 
     def _step_batched(self, tensordict, next_tensordict):
@@ -142,8 +146,6 @@ class RecordTransform(Transform):
     @staticmethod
     def _metrics(base, b: int, ep) -> dict:
         """Env b's end-of-episode metrics, with MergeEnv's names and types (last_info)."""
-        from ldpd.sim import xp as X
-
         m = {k: float(ep.get(k)[b]) for k in ep.keys()}
         for k in ("success", "collision"):
             if k in m:
@@ -151,8 +153,8 @@ class RecordTransform(Transform):
         for k in ("n_cav", "steps"):
             if k in m:
                 m[k] = int(round(m[k]))
-        n_cav = int(base.n_cav[b])
-        m["n_hv"] = int(base.n_hv[b])
+        n_cav = m["n_cav"]
+        m["n_hv"] = int(X.to_numpy(base.n_hv)[b])
         m["pet"] = [float(p) for p in base.episode_pets(b)]
         m["all_exited"] = bool(X.to_numpy(base.exited[b])[:n_cav].all())
         return m

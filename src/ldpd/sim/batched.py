@@ -149,6 +149,7 @@ class BatchedMergeEnv(EnvBase):
             self.code_hist = xp.full((B, T, N), ABSENT, dtype=np.int8)
         self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
         self._make_specs()
+        self._last = None  # the last (observation, mask, state): see _outputs
         self._reset_envs(np.arange(B), None)
 
     def _setup(self, config, num_envs: int, pet: bool) -> None:
@@ -222,6 +223,7 @@ class BatchedMergeEnv(EnvBase):
         """Spawn new episodes in envs (numpy indices), all their rows written at once."""
         if envs.size == 0:
             return
+        self._last = None  # those envs' cached outputs are stale now
         if seeds is None:
             seeds = episode_seed(self._seed, envs + self.env_offset, self.counter[envs])
             self.counter[envs] += 1
@@ -299,17 +301,24 @@ class BatchedMergeEnv(EnvBase):
     def _blocks(self, a):
         return a.reshape(self.B, self.n_per)
 
-    def observation(self):
-        """[B, A, K, F] float32, MergeEnv._observe / kinematics_rows semantics, vectorised."""
+    def _sel(self, envs):
+        """Index of the envs an output is computed for: all (None) or an index array."""
+        return slice(None) if envs is None else self.xp.asarray(envs)
+
+    def observation(self, envs=None):
+        """[B, A, K, F] float32 (or [len(envs), ...]), MergeEnv._observe / kinematics_rows
+        semantics, vectorised."""
         xp, st, lt = self.xp, self.st, self.st.lanes
-        B, N, A, K = self.B, self.n_per, self.n_agents, self.k_obs
-        x, y = self._blocks(st.x), self._blocks(st.y)
-        sp, h = self._blocks(st.speed), self._blocks(st.heading)
-        pres = self._blocks(st.present)
+        N, A, K = self.n_per, self.n_agents, self.k_obs
+        e = self._sel(envs)
+        x, y = self._blocks(st.x)[e], self._blocks(st.y)[e]
+        sp, h = self._blocks(st.speed)[e], self._blocks(st.heading)[e]
+        pres = self._blocks(st.present)[e]
+        B = x.shape[0]
         c, s = xp.cos(h), xp.sin(h)
         feats = xp.stack([xp.ones((B, N)), x, y, sp * c, sp * s, c, s], axis=2)  # [B, N, 7]
         ex, ey = x[:, :A], y[:, :A]  # agent slot i = row i
-        x0 = lt.x0[self._blocks(st.lane)[:, :A]]
+        x0 = lt.x0[self._blocks(st.lane)[e][:, :A]]
         d = xp.hypot(x[:, None, :] - ex[:, :, None], y[:, None, :] - ey[:, :, None])
         cand = pres[:, None, :] & (d < float(self.cfg["perception_distance"]))
         cand &= ~X.eye_mask(xp, A, N)[None]
@@ -326,32 +335,39 @@ class BatchedMergeEnv(EnvBase):
         out = xp.concatenate([ego[:, :, None, :], rel], axis=2) / self._scale
         if self.cfg["obs_clip"]:
             out[..., 1:5] = xp.clip(out[..., 1:5], -1, 1)
-        out = xp.where(self.alive[:, :, None, None], out, 0.0)
+        out = xp.where(self.alive[e][:, :, None, None], out, 0.0)
         return out
 
-    def action_masks(self):
-        """[B, A, 5] bool, MergeEnv.action_masks semantics."""
+    def action_masks(self, envs=None):
+        """[B, A, 5] bool (or [len(envs), ...]), MergeEnv.action_masks semantics."""
         xp, st, lt = self.xp, self.st, self.st.lanes
         A = self.n_agents
-        rows = (xp.arange(self.B) * self.n_per)[:, None] + xp.arange(A)[None, :]
+        e = xp.arange(self.B) if envs is None else xp.asarray(envs)
+        rows = (e * self.n_per)[:, None] + xp.arange(A)[None, :]
         lane, px, py = st.lane[rows], st.x[rows], st.y[rows]
         left = P.reachable(lt, lt.side_left[lane], px, py)
         right = P.reachable(lt, lt.side_right[lane], px, py)
         si = st.speed_index[rows]
         n = self._ts.size
         m = xp.stack([left, xp.ones(left.shape, dtype=bool), right, si < n - 1, si > 0], axis=2)
-        return m | ~self.alive[:, :, None]
+        return m | ~self.alive[e][:, :, None]
 
-    def global_state(self):
-        """[B, S, 8] float32, MergeEnv.global_state layout (CAVs by slot, then HVs)."""
+    def global_state(self, envs=None):
+        """[B, S, 8] float32 (or [len(envs), ...]), MergeEnv.global_state layout (CAVs by
+        slot, then HVs)."""
         xp, st = self.xp, self.st
-        B, N, S = self.B, self.n_per, self.n_state
-        h = st.heading
+        N, S = self.n_per, self.n_state
+        if envs is None:
+            B, rows = self.B, slice(None)
+        else:
+            e = xp.asarray(envs)
+            B, rows = e.shape[0], (e[:, None] * N + xp.arange(N)[None, :]).reshape(-1)
+        h, x, y, v = st.heading[rows], st.x[rows], st.y[rows], st.speed[rows]
         c, s = xp.cos(h), xp.sin(h)
-        pres = st.present
-        feat = xp.stack([xp.ones(st.n), xp.where(st.kind == CAV, 1.0, 0.0), st.x, st.y,
-                         st.speed * c, st.speed * s, c, s], axis=1) / self._sscale
-        srow = self.state_row.reshape(-1)
+        pres = st.present[rows]
+        feat = xp.stack([xp.ones(B * N), xp.where(st.kind[rows] == CAV, 1.0, 0.0), x, y,
+                         v * c, v * s, c, s], axis=1) / self._sscale
+        srow = self.state_row[self._sel(envs)].reshape(-1)
         ok = pres & (srow >= 0)
         dest = (xp.arange(B * N) // N) * S + srow
         out = xp.zeros((B * S, len(STATE_FEATURES)))
@@ -389,6 +405,7 @@ class BatchedMergeEnv(EnvBase):
         """One decision for every env (actions [B, A] in the state's namespace). Returns a dict
         of namespace arrays: rewards [B, A], terminated, truncated [B], and for the envs whose
         episode ended, their metrics (``episode``: dict of [B] arrays, valid where done)."""
+        self._last = None  # the cached outputs no longer describe the state
         xp, st = self.xp, self.st
         B, N, A, F = self.B, self.n_per, self.n_agents, self.frames
         acting = X.copy(self.alive)
@@ -484,10 +501,29 @@ class BatchedMergeEnv(EnvBase):
         t = t.to(self.device)
         return t if dtype is None else t.to(dtype)
 
-    def _obs_td(self, reward=None, episode=None) -> TensorDict:
+    def _outputs(self, envs=None) -> tuple:
+        """(observation, action_mask, state) of every env. With ``envs`` (a partial reset),
+        only those envs are computed, the others come from the last call: they have not
+        moved since. The cached arrays are never written in place (the tensordicts handed
+        out may share their memory)."""
+        if envs is None or self._last is None:
+            out = (self.observation(), self.action_masks(), self.global_state())
+        elif len(envs) == 0:
+            out = self._last
+        else:
+            e = self.xp.asarray(envs)
+            out = tuple(X.copy(a) for a in self._last)
+            out[0][e] = self.observation(envs)
+            out[1][e] = self.action_masks(envs)
+            out[2][e] = self.global_state(envs)
+        self._last = out
+        return out
+
+    def _obs_td(self, reward=None, episode=None, envs=None) -> TensorDict:
         B, A = self.B, self.n_agents
-        agents = {"observation": self._tt(self.observation(), torch.float32),
-                  "action_mask": self._tt(self.action_masks(), torch.bool),
+        obs, mask, state = self._outputs(envs)
+        agents = {"observation": self._tt(obs, torch.float32),
+                  "action_mask": self._tt(mask, torch.bool),
                   "alive": self._tt(X.copy(self.alive), torch.bool)}  # no shared memory
         if reward is not None:
             agents["reward"] = self._tt(reward, torch.float32).unsqueeze(-1)
@@ -498,7 +534,7 @@ class BatchedMergeEnv(EnvBase):
             ep = {k: self._tt(v, torch.float32).reshape(B, 1) for k, v in episode.items()}
         return TensorDict(
             {"agents": TensorDict(agents, batch_size=[B, A], device=self.device),
-             "state": self._tt(self.global_state(), torch.float32),
+             "state": self._tt(state, torch.float32),
              "episode": TensorDict(ep, batch_size=[B], device=self.device)},
             batch_size=[B], device=self.device)
 
@@ -518,8 +554,11 @@ class BatchedMergeEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         B = self.B
-        self._reset_envs(*self._reset_request(tensordict))
-        td = self._obs_td()
+        envs, seeds = self._reset_request(tensordict)
+        last = self._last
+        self._reset_envs(envs, seeds)
+        self._last = last  # the other envs' outputs are still current: recompute envs only
+        td = self._obs_td(envs=None if len(envs) == B else envs)
         z = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
         for key in ("done", "terminated", "truncated"):
             td.set(key, z.clone())
@@ -555,7 +594,7 @@ class BatchedMergeEnv(EnvBase):
             target_lane=st.target_lane[rows], target_speed=st.target_speed[rows],
             speed_index=np.where(st.kind[rows] == CAV, st.speed_index[rows], -1),
             crashed=st.crashed[rows], timer=np.where(st.kind[rows] == HV, st.timer[rows], 0.0),
-            agent_vehicle=agent_vehicle, action_mask=X.to_numpy(self.action_masks()[b]),
+            agent_vehicle=agent_vehicle, action_mask=X.to_numpy(self.action_masks([b])[0]),
             target_speeds=self._ts.copy(), hv_params=dict(self.cfg["hv_params"]),
             impact=imp.reshape(-1, 2), dt=self.dt, frames=self.frames)
 
@@ -575,6 +614,7 @@ class BatchedMergeEnv(EnvBase):
         its slot. ``n_cav`` is the episode's CAV count (``MergeEnv.n_cav``); by default the
         first HV's vid. The agents' alive and exited flags come from the state; the episode's
         sums (reward, speed, collision, step) are left as they are."""
+        self._last = None
         n = state.n
         vid = X.to_numpy(state.vid).astype(np.int64)
         N, A = self.n_per, self.n_agents

@@ -67,11 +67,19 @@ def _worker(conn, config, n, offset, seed, pet, bufs):
         conn.send(("error", f"{type(e).__name__}: {e}"))
         return
 
-    def publish(out=None):
-        bufs["observation"][sl] = env.observation()
-        bufs["action_mask"][sl] = env.action_masks()
+    def publish(out=None, envs=None):
+        """Write the outputs to the shared arrays: all of this worker's envs, or after a
+        partial reset only the reset envs (the others' rows are still those of the last step)."""
+        if envs is None:
+            bufs["observation"][sl] = env.observation()
+            bufs["action_mask"][sl] = env.action_masks()
+            bufs["state"][sl] = env.global_state()
+        elif len(envs):
+            rows = offset + np.asarray(envs)
+            bufs["observation"][rows] = env.observation(envs)
+            bufs["action_mask"][rows] = env.action_masks(envs)
+            bufs["state"][rows] = env.global_state(envs)
         bufs["alive"][sl] = env.alive
-        bufs["state"][sl] = env.global_state()
         if out is None:
             for k in ("reward", "terminated", "truncated", "done", "episode"):
                 bufs[k][sl] = 0
@@ -82,6 +90,7 @@ def _worker(conn, config, n, offset, seed, pet, bufs):
             bufs["episode"][sl] = np.stack([out["episode"][k] for k in EPISODE_KEYS], axis=1)
 
     publish()
+    current = True  # the shared arrays hold the outputs of the present state
     conn.send(("ok", None))
     while True:
         try:
@@ -91,11 +100,13 @@ def _worker(conn, config, n, offset, seed, pet, bufs):
         try:
             if cmd == "step":
                 publish(env.step_arrays(bufs["action"][sl].copy()))
+                current = True
                 res = None
             elif cmd == "reset":
                 envs, seeds = arg
                 env._reset_envs(envs, seeds)
-                publish()
+                publish(envs=envs if current else None)
+                current = True
                 res = None
             elif cmd == "seed":
                 env._set_seed(arg)
@@ -103,6 +114,7 @@ def _worker(conn, config, n, offset, seed, pet, bufs):
             elif cmd == "call":
                 name, args = arg
                 res = getattr(env, name)(*args)
+                current &= name != "load_state"  # its env's rows are stale until published
             elif cmd == "get":
                 res = getattr(env, arg)
             elif cmd == "close":

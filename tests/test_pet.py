@@ -104,3 +104,13 @@ def test_batched_env_pet_equals_the_definition():
             with_pet += bool(ref)
         env._reset_envs(done, None)
     assert checked > 30 and with_pet > 5
+
+
+def test_merge_pet_rejects_mismatched_shapes():
+    import pytest
+
+    t = np.arange(4) / 15.0
+    with pytest.raises(ValueError, match=r"got \[4, 3\] and \[4, 2\]"):
+        merge_pet(t, np.zeros((4, 3)), np.zeros((4, 2), dtype=np.int8), 5.0, (320, 420))
+    assert merge_pet(t[:0], np.zeros((0, 3)), np.zeros((0, 3), dtype=np.int8), 5.0,
+                     (320, 420)) == []

@@ -34,7 +34,7 @@ fidelity: $(STAMP)
 
 # The batched backend on a GPU: torch-on-GPU vs numpy equality, then decisions/s (minutes).
 device-check: $(STAMP)
-	$(BIN)/python -m ldpd.sim.devicecheck --device cuda
+	$(BIN)/python -m ldpd.bench.devicecheck --device cuda
 
 clean:
 	rm -rf $(VENV) outputs multirun

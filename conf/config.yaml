@@ -1,5 +1,7 @@
 # ldpd: python -m ldpd.run algo=mappo scenario=2 density=medium
-# Values here; types and the full list of keys in ldpd.config (the "ldpd_schema" node).
+# Every key, its type and its default: ldpd.config (the "ldpd_schema" node, and one schema per
+# algorithm stored as the `algo` group's options: maa2c, mappo, maacktr, ldpd). The files here
+# pick options and set what an option or an experiment budget changes.
 defaults:
   - ldpd_schema
   - algo: maa2c

@@ -104,8 +104,8 @@ def main(argv: list[str] | None = None) -> int:
 
                     checker = SafetyChecker(n_step=5, seed=0)  # as Teacher (safety.seed = 0)
             else:
-                teacher = Teacher({"model": "ldpd_expert/v1", "safety_check": not args.no_safety,
-                                   "use_tools": use_tools})
+                teacher = Teacher({"model": "ldpd_expert/v1", "use_tools": use_tools},
+                                  safety={"teacher": not args.no_safety})
             cell = []
             seeds = range(0, 600, 20) if args.eval_seeds else range(args.seed_start, args.seed_start + args.seeds)
             for s in seeds:

@@ -19,15 +19,27 @@ Behaviours (one per received ``POST /v1/chat/completions``):
 * ``{"garbage": True}``                                 200 with a non-JSON body
 * ``{"garbage": "nochoices"}``                          200 with JSON lacking ``choices``
 * ``{"status": 500}`` (any code)                       that status with an OpenAI error body
+* ``{"status": 400, "message": "..."}``                  that status with this error message (and
+  ``"error_type"`` if given), e.g. a context-overflow 400
 * ``{"stall": seconds}``                                sleep, then answer (``text`` if given,
-  else ``"stalled"``); combine with other keys, e.g. ``{"stall": 1, "status": 500}``
+  else ``"stalled"``); combine with other keys, e.g. ``{"stall": 1, "status": 500}``. While it
+  sleeps the handler watches its socket: a client that hangs up (a cancelled request) ends the
+  stall at once and is counted in ``server.aborted`` (no answer is sent)
+* ``{"drop": True}``                                    close the connection without answering
+* ``{"finish_reason": "length"}``                       overrides the finish reason (a server that
+  truncated the answer at ``max_tokens`` or at its context)
 * ``{"usage": {"prompt_tokens": P, "completion_tokens": C}}`` overrides token counts (by default
   prompt tokens = whitespace words of all message contents, completion = words of the answer)
+
+``server.n_ctx`` (default ``None``): when set, a request whose prompt has more whitespace words
+than that is answered like llama.cpp's server answers a prompt over its context: HTTP 400,
+``"the request exceeds the available context size, try increasing it"``.
 
 Selection: ``server.responder`` (callable ``body -> behaviour``) wins if set; else the next item
 of ``server.script`` is consumed; once that is exhausted, ``server.default`` (``{"text": "ok"}``)
 is used. ``GET /v1/models`` lists ``server.model_ids``. ``server.request_headers`` holds the HTTP headers of
-each chat request (e.g. to check the ``Authorization`` a client sent).
+each chat request (e.g. to check the ``Authorization`` a client sent). ``server.aborted`` counts
+the stalled requests whose client hung up; ``server.active`` the requests being handled now.
 
 Handler threads are daemon threads and the server never waits for them on shutdown, so a stalled
 request cannot hang a test's teardown.
@@ -36,6 +48,8 @@ request cannot hang a test's teardown.
 from __future__ import annotations
 
 import json
+import select
+import socket
 import threading
 import time
 from collections.abc import Callable
@@ -86,6 +100,28 @@ class _Handler(BaseHTTPRequestHandler):
         except (BrokenPipeError, ConnectionResetError, OSError):
             pass  # the client gave up (timeout): nothing to do
 
+    def _stall(self, seconds: float) -> bool:
+        """Sleep ``seconds``; False as soon as the client hangs up (nothing to answer then)."""
+        end = time.monotonic() + seconds
+        conn = self.connection
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                return True
+            try:
+                readable, _, _ = select.select([conn], [], [], min(left, 0.02))
+            except (OSError, ValueError):
+                return False
+            if readable:
+                try:
+                    data = conn.recv(1, socket.MSG_PEEK)
+                except OSError:
+                    data = b""
+                if not data:  # EOF or reset: the client gave up on this request
+                    return False
+                time.sleep(max(end - time.monotonic(), 0.0))  # pipelined bytes: just wait
+                return True
+
     def do_GET(self) -> None:  # noqa: N802
         if self.path.rstrip("/").endswith("/models"):
             data = [{"id": m, "object": "model", "owned_by": "fake"} for m in self.server.fake.model_ids]
@@ -106,12 +142,36 @@ class _Handler(BaseHTTPRequestHandler):
             return
         fake = self.server.fake
         behaviour = fake._next_behaviour(body, {k.lower(): v for k, v in self.headers.items()})
+        with fake._lock:
+            fake._active += 1
+        try:
+            self._answer(fake, body, behaviour)
+        finally:
+            with fake._lock:
+                fake._active -= 1
+
+    def _answer(self, fake: "FakeLLMServer", body: dict, behaviour: Behaviour) -> None:
         stall = behaviour.get("stall")
-        if stall:
-            time.sleep(float(stall))
+        if stall and not self._stall(float(stall)):
+            with fake._lock:
+                fake._aborted += 1
+            self.close_connection = True
+            return
+        if behaviour.get("drop"):
+            self.close_connection = True
+            try:
+                self.connection.shutdown(socket.SHUT_RDWR)
+            except OSError:
+                pass
+            return
+        if fake.n_ctx is not None and _words(body.get("messages")) > int(fake.n_ctx):
+            behaviour = {"status": 400, "error_type": "exceed_context_size_error",
+                         "message": "the request exceeds the available context size, try increasing it"}
         if "status" in behaviour and int(behaviour["status"]) != 200:
             code = int(behaviour["status"])
-            err = {"error": {"message": f"fake error {code}", "type": "server_error", "code": code}}
+            message = behaviour.get("message", f"fake error {code}")
+            etype = behaviour.get("error_type", "server_error" if code >= 500 else "invalid_request_error")
+            err = {"error": {"message": message, "type": etype, "code": code}}
             self._send(code, json.dumps(err).encode())
             return
         garbage = behaviour.get("garbage")
@@ -138,6 +198,9 @@ class FakeLLMServer:
         self.responder = responder
         self.default: Behaviour = default if default is not None else {"text": "ok"}
         self.model_ids = model_ids
+        self.n_ctx: int | None = None
+        self._aborted = 0
+        self._active = 0
         self._lock = threading.Lock()
         self._requests: list[dict] = []
         self._headers: list[dict[str, str]] = []
@@ -201,10 +264,23 @@ class FakeLLMServer:
         with self._lock:
             return len(self._requests)
 
+    @property
+    def aborted(self) -> int:
+        """Stalled requests whose client hung up before the answer (cancelled requests)."""
+        with self._lock:
+            return self._aborted
+
+    @property
+    def active(self) -> int:
+        """Requests being handled right now (stalled ones included)."""
+        with self._lock:
+            return self._active
+
     def reset(self) -> None:
         with self._lock:
             self._requests.clear()
             self._headers.clear()
+            self._aborted = 0
 
     # -- internals -----------------------------------------------------------------------------
     def _next_behaviour(self, body: dict, headers: dict[str, str]) -> Behaviour:
@@ -256,6 +332,7 @@ class FakeLLMServer:
             "object": "chat.completion",
             "created": int(time.time()),
             "model": body.get("model", "fake"),
-            "choices": [{"index": 0, "message": message, "finish_reason": finish, "logprobs": None}],
+            "choices": [{"index": 0, "message": message, "finish_reason": behaviour.get("finish_reason", finish),
+                         "logprobs": None}],
             "usage": usage,
         }

@@ -6,9 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from ldpd.envs import make_env
+from ldpd.environment import make_env
 from ldpd.envs.merge import MergeEnv
 from ldpd.sim import SimState
 from ldpd.sim import physics as P
@@ -187,11 +188,14 @@ def test_device_check_runs_and_agrees_on_the_cpu(tmp_path):
     torch arrays agree with numpy and the JSON carries a ratio for every size."""
     import json
 
-    from ldpd.sim import devicecheck
+    from ldpd.bench import devicecheck
 
     out = tmp_path / "dc.json"
-    devicecheck.main(["--device", "cpu", "--sizes", "16", "--steps", "3", "--out", str(out)])
+    devicecheck.main(["--device", "cpu", "--sizes", "16", "--steps", "3", "--train-envs", "2",
+                      "--train-episodes", "4", "--out", str(out)])
     res = json.loads(out.read_text())
+    [train] = res["training"]  # device=cpu: the CPU row only
+    assert train["device"] == "cpu" and train["episodes"] >= 4 and train["frames_per_s"] > 0
     assert res["equality"]["equal"] and res["equality"]["max_dx"] < 1e-9
     assert [r["path"] for r in res["speed"]][-1] == "batched B=16, torch on cpu"
     assert all(r["decisions_per_s"] > 0 and r["x_highway"] > 0 for r in res["speed"])
@@ -220,3 +224,97 @@ def test_partial_reset_outputs_equal_a_full_recomputation(backend):
         assert np.array_equal(td["agents", "action_mask"].numpy(), full[1])
         assert np.array_equal(td["state"].numpy(), full[2].astype(np.float32))
     assert partial >= 5
+
+
+def _same_metrics(a: dict, b: dict, speed_tol: float = 0.0) -> bool:
+    """Two end-of-episode dicts: the same keys, types and values (NaN equal to NaN); avg_speed
+    within speed_tol (the backends sum the CAV speeds in different orders)."""
+    if a.keys() != b.keys() or any(type(a[k]) is not type(b[k]) for k in a):
+        return False
+    for k in a:
+        x, y = a[k], b[k]
+        if k == "avg_speed":
+            if not (abs(x - y) <= speed_tol or (np.isnan(x) and np.isnan(y))):
+                return False
+        elif isinstance(x, float):
+            if not (x == y or (np.isnan(x) and np.isnan(y))):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+@pytest.mark.parametrize("scenario,density", [(1, "medium"), (2, "hard")])
+def test_per_env_interface_matches_merge_env(scenario, density):
+    """scenes / counts / episode_end / num_envs / scenario / density / spec_road of the batched
+    env for given episode seeds: the scenes and counts of MergeEnv.reset(seed), and on each
+    env's done step the dict MergeEnv puts in info["episode"] (same names, types and values)."""
+    cfg = {"scenario": scenario, "density": density}
+    seeds = [4, 15, 23]
+    be = BatchedMergeEnv(cfg, num_envs=3, seed=0)
+    be.reset(be.reset().empty().set("episode_seed", torch.tensor(seeds)))
+    hw = [MergeEnv(cfg) for _ in seeds]
+    infos = [h.reset(seed=s)[1] for h, s in zip(hw, seeds)]
+    assert be.num_envs == 3 and (be.scenario, be.density) == (scenario, density)
+    assert be.spec_road == hw[0].spec_road
+    assert [s.vid.tolist() for s in be.scenes()] == [h.scene().vid.tolist() for h in hw]
+    assert [s.step for s in be.scenes([2, 0])] == [0, 0] and be.scenes([]) == []
+    n_cav, n_hv = be.counts([2, 0])
+    assert n_cav.tolist() == [hw[2].n_cav, hw[0].n_cav] and n_hv.tolist() == [hw[2].n_hv, hw[0].n_hv]
+    with pytest.raises(IndexError, match="out of range 0..2"):
+        be.counts([3])
+    rng = np.random.default_rng(0)
+    ends = {}
+    for _ in range(100):
+        acts = np.stack([_valid(rng, i["action_mask"]) for i in infos])
+        td = be.step(TensorDict({("agents", "action"): torch.as_tensor(acts)}, [3]))
+        for b, h in enumerate(hw):
+            if b in ends:
+                continue
+            _, _, term, trunc, infos[b] = h.step(acts[b])
+            if term or trunc:
+                ends[b] = True
+                ep = infos[b]["episode"]
+                assert _same_metrics(be.episode_end(b), ep, speed_tol=1e-9)
+                # from the done step's ("episode", k) entries (float32), env b's own for the rest
+                m = be.episode_end(b, td["next", "episode"])
+                assert m["reward"] == pytest.approx(ep["reward"], rel=1e-6)
+                assert (m["collision"], m["n_cav"], m["steps"], m["pet"]) == (
+                    ep["collision"], ep["n_cav"], ep["steps"], ep["pet"])
+        if len(ends) == 3:
+            break
+    assert len(ends) == 3
+
+
+def test_shared_definitions_on_both_backends():
+    """One definition each, used by both backends: the specs (merge_specs for the batch shape),
+    the slot allocation (the same draws), the reward (eq. 2 on arrays, the scalar form too)."""
+    from ldpd.envs.reward import agent_rewards, reward_terms
+    from ldpd.envs.road import road_spec
+    from ldpd.envs.spawn import allocate_slots, draw_episode
+    from ldpd.envs.torchrl_env import MergeTorchEnv, merge_specs
+
+    cfg = {"scenario": 2, "density": "hard"}
+    be, te = BatchedMergeEnv(cfg, num_envs=5, seed=0), MergeTorchEnv(cfg)
+    for env in (be, te):
+        specs = merge_specs(env.batch_size, env.n_agents, env.k_obs, env.n_state)
+        for name, spec in specs.items():
+            assert getattr(env, name) == spec
+    full = te.env.cfg
+    a = allocate_slots(np.random.default_rng(7), full, 6, 7)
+    assert a == allocate_slots(np.random.default_rng(7), full, 6, 7, road_spec(full))
+    assert sorted(k for k, _, _ in a) == [0] * 6 + [1] * 7
+    ep = draw_episode(np.random.default_rng(11), full)
+    te.env.reset(seed=11)
+    assert (te.env.n_cav, te.env.n_hv) == (ep["n_cav"], ep["n_hv"])
+    assert np.array_equal(te.env.scene().speed, ep["speed"])
+    spec = road_spec(full)
+    r = agent_rewards(np, full, spec, ego_x=np.array([400.0, 100.0]), ego_lane=np.array([8, 0]),
+                      ego_speed=np.array([20.0, 20.0]), ego_crashed=np.array([False, True]),
+                      merge_lane=spec.lane_ids.index(spec.merge_lane),
+                      x=np.array([400.0, 100.0, 412.0]), lane=np.array([8, 0, 8]),
+                      present=np.array([True, True, True]), acting=np.array([True, False]))
+    assert spec.lane_ids[8] == spec.merge_lane
+    assert r[1] == 0.0 and r[0] == reward_terms(
+        crashed=False, speed=20.0, headway=12.0, on_merge_lane=True, x=400.0,
+        merge_end=spec.merge_end, merge_length=spec.merge_end - spec.merge_start)["total"]

@@ -15,18 +15,17 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 from tensordict import TensorDict
-from torchrl.envs import TransformedEnv
+from torchrl.envs import Compose, TransformedEnv
 from torchrl.envs.utils import step_mdp
 
 from ldpd.config import TeacherConfig
-from ldpd.envs import make_env
+from ldpd.environment import make_env, teacher_transform
 from ldpd.envs.torchrl_env import MergeTorchEnv
 from ldpd.record import list_episodes, load_episode
 from ldpd.record.transform import RecordTransform
 from ldpd.sim.batched import BatchedMergeEnv
 from ldpd.teacher.safety_checker import SafetyChecker
-from ldpd.teacher.transform import (TeacherExecutor, _sub_envs, attach_teacher, make_teacher,
-                                    teacher_transform)
+from ldpd.teacher.transform import TeacherExecutor, TeacherTransform, make_teacher
 
 CONFIG = {"scenario": 1, "density": "easy"}
 IDLE, FASTER = 1, 3
@@ -34,6 +33,10 @@ IDLE, FASTER = 1, 3
 
 def expert_cfg():
     return OmegaConf.structured(TeacherConfig(kind="expert"))
+
+
+def expert():
+    return make_teacher(expert_cfg())
 
 
 def decisions(t) -> int:
@@ -61,14 +64,12 @@ def assert_same_advice(got: dict, d) -> None:
 
 
 def test_batched_teacher_asks_per_env_and_matches_highway():
-    env = attach_teacher(make_env(1, "easy", num_envs=3, seed=0, backend="batched"), expert_cfg())
+    env = make_env(1, "easy", num_envs=3, seed=0, backend="batched", teacher=expert())
     base = env.base_env
     assert isinstance(base, BatchedMergeEnv)  # kept batched, not remade as a SerialEnv
     t = teacher_transform(env)
     td = env.reset()
     assert decisions(t) == 3  # one decision per env of the batch
-    views = _sub_envs(env)
-    assert len(views) == 3 and all(a is b for a, b in zip(views, _sub_envs(base)))  # cached
     A = base.n_agents
     act, valid = td["agents", "teacher_action"], td["agents", "teacher_valid"]
     mask, alive = td["agents", "action_mask"], td["agents", "alive"]
@@ -83,10 +84,10 @@ def test_batched_teacher_asks_per_env_and_matches_highway():
     for b in range(3):
         hw = MergeTorchEnv(dict(CONFIG))
         hw.reset(TensorDict({"episode_seed": torch.tensor([int(seeds0[b])])}, []))
-        np.testing.assert_array_equal(views[b].scene().x, hw.scene().x)
+        np.testing.assert_array_equal(base.scenes([b])[0].x, hw.scene().x)
         d = hw_teacher.decide(hw.scene())
         assert_same_advice(advice(td, b), d)
-        assert views[b].teacher_reasoning == list(d.reasoning)
+        assert t.reasoning(b) == list(d.reasoning)
     before = [advice(td, b) for b in range(3)]
     # partial reset of env 1: only env 1 is asked, the others keep their advice
     # (as the collector does it: the last tensordict with a "_reset" mask)
@@ -107,7 +108,7 @@ def test_batched_teacher_asks_per_env_and_matches_highway():
     t.active = False  # after the teaching phase: neutral advice, no call
     td3 = env.reset()
     assert decisions(t) == 7 and not td3["agents", "teacher_valid"].any()
-    assert all(v.teacher_reasoning is None for v in views)
+    assert all(t.reasoning(b) is None for b in range(3))
     env.close()
 
 
@@ -128,7 +129,7 @@ def test_safety_checker_shields_batched_students_as_on_highway():
         for hw in hws:
             hw.step(TensorDict({"agents": {"action": torch.full((A,), FASTER)}}, []))
     actor = SimpleNamespace(in_keys=[("agents", "observation")], out_keys=[("agents", "action")])
-    ex = TeacherExecutor(actor, SimpleNamespace(execute="teacher"), env, safety_check=True)
+    ex = TeacherExecutor(actor, env, shield=SafetyChecker(n_step=5))
     changed = 0
     for a in range(5):
         td["agents", "action"] = torch.full((3, A), a, dtype=torch.int64)
@@ -165,14 +166,15 @@ def test_recording_two_batched_envs(tmp_path):
     assert isinstance(env, TransformedEnv) and isinstance(env.transform, RecordTransform)
     base = env.base_env
     seen: list[list] = [[], []]
-    orig = base.scene
+    orig = base.scenes
 
-    def spy(b=0):
-        s = orig(b)
-        seen[b].append(s)
-        return s
+    def spy(envs=None):
+        out = orig(envs)
+        for b, s in zip(envs, out):
+            seen[b].append(s)
+        return out
 
-    base.scene = spy
+    base.scenes = spy
     rng = torch.Generator().manual_seed(0)
     ends = _run_until_each_done_once(
         env, lambda td: torch.randint(0, 5, td["agents", "alive"].shape, generator=rng))
@@ -205,13 +207,14 @@ def test_batched_recorded_frames_equal_highway_ones(tmp_path):
     executed actions) write the same frames (vehicles, agents, teacher) and metric names."""
     bdir, hdir = tmp_path / "batched", tmp_path / "highway"
     rec = {"run_dir": str(bdir), "train_every": 1, "config": CONFIG}
-    benv = attach_teacher(make_env(1, "easy", num_envs=2, seed=0, backend="batched", record=rec),
-                          expert_cfg())
+    benv = make_env(1, "easy", num_envs=2, seed=0, backend="batched", record=rec,
+                    teacher=expert())
     base = benv.base_env
     td = benv.reset()
     hw = highway_on_seed(int(base.last_seed[1]))
-    henv = attach_teacher(TransformedEnv(hw, RecordTransform(str(hdir), 1, 1, CONFIG)),
-                          expert_cfg())
+    advice_t = TeacherTransform(expert(), hw.n_agents)
+    henv = TransformedEnv(hw, Compose(RecordTransform(str(hdir), 1, CONFIG,
+                                                      reasoning=advice_t.reasoning), advice_t))
     htd = henv.reset()
     assert torch.equal(htd["agents", "teacher_action"], td["agents", "teacher_action"][1])
     steps = 0
@@ -227,9 +230,11 @@ def test_batched_recorded_frames_equal_highway_ones(tmp_path):
         td, htd = step_mdp(td), step_mdp(htd)
     benv.close()
     henv.close()
-    b_ep, h_ep = load_episode(bdir, 2_000_000), load_episode(hdir, 2_000_000)
+    # the highway twin is a one-env run: its env is env 0 (ids 1 000 000 + k)
+    b_ep, h_ep = load_episode(bdir, 2_000_000), load_episode(hdir, 1_000_000)
     assert len(b_ep["frames"]) == len(h_ep["frames"]) == steps > 0
-    assert b_ep["meta"] == h_ep["meta"]
+    assert b_ep["meta"]["worker"] == 1 and h_ep["meta"]["worker"] == 0
+    assert {**b_ep["meta"], "worker": 0} == h_ep["meta"]
     for bf, hf in zip(b_ep["frames"], h_ep["frames"]):
         assert bf["step"] == hf["step"]
         assert set(bf) == set(hf) and "teacher" in bf
@@ -257,7 +262,7 @@ def test_cli_ldpd_on_the_batched_backend(tmp_path):
     env.pop("HYDRA_FULL_ERROR", None)
     r = subprocess.run(
         [sys.executable, "-m", "ldpd.run", "experiment=smoke", "algo=ldpd", "teacher=expert",
-         "env.backend=batched", "env.num_envs=2", "train.episodes=2", "teacher.episodes=2",
+         "env.backend=batched", "env.num_envs=2", "train.episodes=2", "teaching.episodes=2",
          "train.eval_every=2", "train.steps_per_batch=20", "eval.seeds=[0]",
          "record.train_every=1", f"hydra.run.dir={run_dir}"],
         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
@@ -265,7 +270,7 @@ def test_cli_ldpd_on_the_batched_backend(tmp_path):
     with (run_dir / "metrics.csv").open() as f:
         table = list(csv.DictReader(f))
     assert int(table[-1]["episode"]) >= 2
-    assert float(table[-1]["teacher/requests"]) > 0
+    assert float(table[-1]["teacher/decisions"]) > 0
     train = sorted((run_dir / "mcap").glob("train*.mcap"))
     assert {p.name.split("_")[0] for p in train} == {"train0", "train1"}
     infos = [i for i in list_episodes(run_dir) if i.episode >= 1_000_000]

@@ -105,7 +105,11 @@ def test_sweep_two_seeds(tmp_path, launcher):
     ("density=extreme", ["density='extreme'", "easy, medium, hard"], 2),
     ("scenario=3", ["scenario=3", "1, 2"], 2),
     ("algo.lr=-1", ["algo.lr=-1", "> 0"], 2),
-    ("teacher.kind=oracle", ["teacher.kind='oracle'", "expert"], 2),
+    ("teacher.kind=oracle", ["teacher.kind", "oracle", "none, expert, llm"], 1),  # an Enum
+    ("algo.kfac.lr=1", ["algo.kfac", "MAA2CConfig"], 1),  # K-FAC is MAACKTR's
+    ("+algo.kfac.lr=1", ["algo.kfac", "not a key of MAA2CConfig", "allowed: name, gamma"], 2),
+    ("teacher.use_tools=sometimes", ["teacher.use_tools='sometimes'", "auto, true, false"], 2),
+    ("safety_check=true", ["safety_check"], 1),  # now safety.students
     ("+env.overrides.lane_widht=3", ["lane_widht", "lane_width"], 2),
     ("env.workers=2", ["env.workers=2", "env.backend=batched"], 2),
     ("env.workers=0", ["env.workers=0", "> 0"], 2),
@@ -146,16 +150,28 @@ def test_wandb_offline_logger(tmp_path):
 
 
 def test_ldpd_distils_then_stops_calling_the_teacher(tmp_path):
-    d = train(tmp_path, "ldpd", "algo=ldpd", "teacher.episodes=3", "train.episodes=6")
-    table = rows(d)
-    assert len(table) == 3 and int(table[0]["episode"]) == 0 and int(table[2]["episode"]) >= 6
-    during, after = table[1], table[2]
-    assert float(during["kl_weight"]) > 0 and float(during["loss_kl_teacher"]) > 0
-    assert float(during["teacher/requests"]) > 0
-    # after the teaching phase: lambda is 0, no KL term, and not one more LLM request
-    assert float(after["kl_weight"]) == 0 and after["loss_kl_teacher"] == ""
-    assert after["teacher/requests"] == during["teacher/requests"]
-    assert json.loads((d / "eval.json").read_text())["algo"] == "ldpd"
+    """The default expert (vectorised: no requests) and its ReAct loop through litellm
+    (teacher.engine=react) teach the same: the same decisions, losses and eval.json."""
+    runs_ = {}
+    for engine in ("auto", "react"):
+        d = train(tmp_path, engine, "algo=ldpd", "teaching.episodes=3", "train.episodes=6",
+                  f"teacher.engine={engine}")
+        table = rows(d)
+        assert len(table) == 3 and int(table[0]["episode"]) == 0 and int(table[2]["episode"]) >= 6
+        during, after = table[1], table[2]
+        assert float(during["kl_weight"]) > 0 and float(during["loss_kl_teacher"]) > 0
+        assert float(during["teacher/decisions"]) > 0
+        # after the teaching phase: lambda is 0, no KL term, and not one more teacher decision
+        assert float(after["kl_weight"]) == 0 and after["loss_kl_teacher"] == ""
+        assert after["teacher/decisions"] == during["teacher/decisions"]
+        assert json.loads((d / "eval.json").read_text())["algo"] == "ldpd"
+        runs_[engine] = (d, during)
+    (vec, v_during), (react, r_during) = runs_["auto"], runs_["react"]
+    assert "teacher/requests" not in v_during and float(r_during["teacher/requests"]) > 0
+    assert (vec / "eval.json").read_text() == (react / "eval.json").read_text()
+    for key in ("loss_objective", "loss_kl_teacher", "train_reward", "teacher/decisions",
+                "teacher/cav_decisions", "teacher/corrections", "teacher/fallbacks"):
+        assert v_during[key] == r_during[key], key
 
 
 def test_ldpd_with_an_llm_teacher_over_http(tmp_path, fake_llm):
@@ -171,7 +187,7 @@ def test_ldpd_with_an_llm_teacher_over_http(tmp_path, fake_llm):
     d = train(tmp_path, "llm", "algo=ldpd", "teacher=llm", "teacher.model=openai/fake",
               f"teacher.api_base={fake_llm.api_base}", "teacher.use_tools=false",
               "teacher.timeout_s=5", f"teacher.cache_dir={tmp_path}/cache",
-              "teacher.episodes=3", "train.episodes=4")
+              "teaching.episodes=3", "train.episodes=4")
     table = rows(d)
     requests = float(table[1]["teacher/requests"])
     assert requests > 0 and fake_llm.count >= requests
@@ -195,3 +211,51 @@ def test_checkpoint_scores_the_same_on_both_backends(runs):
     assert b["success_rate"] == h["success_rate"] and b["collision_rate"] == h["collision_rate"]
     assert b["reward"] == pytest.approx(h["reward"], rel=1e-5)
     assert b["avg_speed"] == pytest.approx(h["avg_speed"], rel=1e-5)
+
+
+# ---------------------------------------------------------------------------- pinned numbers
+# tests/data/pinned/<run>/: eval.json and metrics.csv of smoke runs made with the code before
+# the structural refactor (issue 10), each with its command.txt. The same seed must keep giving
+# the same numbers; only timings and the diagnostics whose definition changed are not compared.
+PINNED = Path(__file__).parent / "data" / "pinned"
+NOT_PINNED = {"sps", "approx_kl", "clipfrac", "explained_variance"}
+
+
+def assert_matches_pinned(run_dir: Path, name: str) -> None:
+    ref = PINNED / name
+    got_eval = json.loads((run_dir / "eval.json").read_text())
+    for key, value in json.loads((ref / "eval.json").read_text()).items():  # new keys may exist
+        assert got_eval[key] == value, (name, key)
+    with (ref / "metrics.csv").open() as f:
+        want = list(csv.DictReader(f))
+    got = rows(run_dir)
+    assert len(got) == len(want)
+    for g, w in zip(got, want):
+        for key, value in w.items():
+            if key in NOT_PINNED or key.endswith("_s"):
+                continue
+            if key not in g and key.startswith("teacher/"):  # the vectorised expert makes no
+                continue  # LLM requests: the request layer's counters are not written
+            assert g[key] == value, (name, w["episode"], key)
+    files = sorted(p.name for p in (run_dir / "mcap").iterdir())
+    assert files == (ref / "mcap_files.txt").read_text().split()
+
+
+@pytest.mark.parametrize("algo", ["maa2c", "mappo", "maacktr"])
+def test_highway_smoke_runs_match_pinned(runs, algo):
+    _, dirs = runs
+    assert_matches_pinned(dirs[algo], f"{algo}_highway")
+
+
+def test_ldpd_batched_smoke_run_matches_pinned(tmp_path):
+    args = (PINNED / "ldpd_batched2_s2m" / "command.txt").read_text().split()[4:]
+    assert args[0] == "algo=ldpd"
+    assert_matches_pinned(train(tmp_path, "ldpd", *args), "ldpd_batched2_s2m")
+
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a GPU")
+def test_device_cuda_without_a_gpu_fails_clearly(tmp_path):
+    r = cli("ldpd.run", "experiment=smoke", "device=cuda", f"hydra.run.dir={tmp_path}/bad",
+            cwd=tmp_path)
+    assert r.returncode == 2 and "device='cuda'" in r.stderr and "no GPU" in r.stderr
+    assert "Traceback" not in r.stderr and not (tmp_path / "bad" / "metrics.csv").exists()

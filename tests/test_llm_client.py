@@ -196,7 +196,8 @@ def test_connection_refused_is_a_category():
         port = s.getsockname()[1]  # closed again: nothing listens there
     c = LLMClient(MODEL, api_base=f"http://127.0.0.1:{port}/v1", timeout_s=2, num_retries=0)
     r = c.complete(req("hello"))
-    assert r.error == "connection"
+    assert r.error == "connection_refused"  # a setup error: nothing listens there
+    assert c.stats.requests == 0 and c.stats.client_errors == 1  # nothing was served
 
 
 # --- cache ----------------------------------------------------------------------------------------
@@ -323,7 +324,8 @@ def test_api_key_only_from_env_and_never_stored(fake_llm, tmp_path, monkeypatch)
     fake_llm.script = [{"text": "fine"}, {"status": 401}]
     assert c.complete(req("a")).ok
     bad = c.complete(req("b"))
-    assert bad.error == "http_401"
+    assert bad.error == "auth"  # a 401 is a setup error (and not a request served)
+    assert c.stats.requests == 1 and c.stats.client_errors == 1
     # the key was really used ...
     assert fake_llm.request_headers[0].get("authorization") == f"Bearer {secret}"
     # ... but is nowhere we keep things

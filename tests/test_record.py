@@ -392,6 +392,13 @@ def test_render_gif_mp4_png(tmp_path):
 
 
 # ----------------------------------------------------------------------------- errors / CLI
+def test_actions_are_the_platform_vocabulary():
+    import ldpd.record
+    import ldpd.vocab
+
+    assert ldpd.record.ACTIONS is ldpd.vocab.ACTIONS and list(ldpd.record.ACTIONS) == ACTIONS
+
+
 def test_reader_errors(tmp_path):
     with pytest.raises(RecordError, match="no such file"):
         list_episodes(tmp_path / "nope")

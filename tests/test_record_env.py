@@ -3,7 +3,7 @@
 import numpy as np
 import torch
 
-from ldpd.envs import make_env
+from ldpd.environment import make_env
 from ldpd.evaluation import run_episodes
 from ldpd.record import RunRecorder, list_episodes, load_episode
 

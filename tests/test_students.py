@@ -9,16 +9,16 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from ldpd.config import AlgoConfig
-from ldpd.envs import make_env
-from ldpd.students.algorithms import ALGORITHMS, prepare_batch
+from ldpd.config import algo_config
+from ldpd.environment import make_env
+from ldpd.students.algorithms import explained_variance, make_algorithm, prepare_batch
 from ldpd.students.distill import kl_divergence, kl_to_teacher, kl_weight
 from ldpd.teacher.teacher import teacher_probs
 from ldpd.students.networks import make_actor, make_critic
 
 
 def algo_cfg(name: str, **kw):
-    cfg = OmegaConf.structured(AlgoConfig(name=name))
+    cfg = algo_config({"name": name})
     for k, v in kw.items():
         OmegaConf.update(cfg, k, v)
     return cfg
@@ -28,7 +28,7 @@ def build(name: str, state_shape=(12, 8), **kw):
     torch.manual_seed(0)
     actor = make_actor((5, 7), 5, [32, 32])
     critic = make_critic(state_shape, (5, 7), [32, 32])
-    return ALGORITHMS[name](algo_cfg(name, **kw), actor, critic)
+    return make_algorithm(algo_cfg(name, **kw), actor, critic)
 
 
 @pytest.fixture(scope="module")
@@ -87,9 +87,10 @@ def test_update_changes_policy_and_reports_diagnostics(name, batch):
     logs = algo.update(batch.clone())
     after = list(algo.actor.parameters())
     assert any(not torch.equal(a, b) for a, b in zip(before, after))
-    for key in ("loss_objective", "loss_critic", "entropy", "approx_kl", "clipfrac",
-                "explained_variance"):
-        assert key in logs and math.isfinite(logs[key]) or key == "explained_variance"
+    for key in ("loss_objective", "loss_critic", "entropy", "approx_kl", "explained_variance"):
+        assert key in logs and math.isfinite(logs[key])
+    # clipfrac is PPO's (|ratio - 1| > clip_epsilon): only the algorithm that clips reports it
+    assert ("clipfrac" in logs) == (name == "mappo")
     assert 0 < logs["entropy"] <= math.log(5) + 1e-6
 
 
@@ -135,3 +136,101 @@ def test_lambda_schedule_linear_to_zero():
     assert kl_weight(1000, 10.0, 2000) == pytest.approx(5.0)
     assert kl_weight(1999, 10.0, 2000) == pytest.approx(0.005)
     assert kl_weight(2000, 10.0, 2000) == 0.0 and kl_weight(5000, 10.0, 2000) == 0.0
+
+
+# ------------------------------------------------------------------ diagnostics (CleanRL's)
+def record_policy_diagnostics(algo):
+    """Wrap ``policy_diagnostics`` to keep every minibatch's values (and the parameters it saw)."""
+    seen = []
+    inner = algo.policy_diagnostics
+
+    def spy(mb):
+        out = inner(mb)
+        seen.append(out)
+        return out
+
+    algo.policy_diagnostics = spy
+    return seen
+
+
+def with_collection_actor(algo):
+    """``algo`` with the weights of the actor that collected the ``batch`` fixture."""
+    torch.manual_seed(1)
+    algo.actor.load_state_dict(make_actor((5, 7), 5, [32, 32]).state_dict())
+    return algo
+
+
+def test_policy_diagnostics_zero_while_the_policy_is_unchanged(batch):
+    """The first minibatch of a batch sees the collection-time policy: ratio 1 everywhere."""
+    algo = with_collection_actor(build("mappo"))
+    flat = batch.clone().reshape(-1)
+    d = algo.policy_diagnostics(flat)
+    assert d["approx_kl"] == pytest.approx(0.0, abs=1e-6) and d["clipfrac"] == 0.0
+    # the same numbers as the first minibatch of an update (MAPPO: 4 epochs x 1 minibatch)
+    seen = record_policy_diagnostics(algo)
+    logs = algo.update(batch.clone())
+    assert len(seen) == 4
+    assert seen[0]["approx_kl"] == pytest.approx(0.0, abs=1e-6) and seen[0]["clipfrac"] == 0.0
+    assert seen[1]["approx_kl"] > 1e-6  # after one step the policy moved
+    # averaged over the minibatches, not measured after the update
+    assert logs["approx_kl"] == pytest.approx(sum(s["approx_kl"] for s in seen) / 4, rel=1e-12)
+    assert logs["clipfrac"] == pytest.approx(sum(s["clipfrac"] for s in seen) / 4, rel=1e-12)
+
+
+def test_a2c_single_step_reports_no_policy_change(batch):
+    """MAA2C's one step per batch: the only minibatch precedes the step, so approx_kl is 0 (the
+    old post-update measurement reported the step's own change instead)."""
+    algo = with_collection_actor(build("maa2c"))
+    logs = algo.update(batch.clone())
+    assert logs["approx_kl"] == pytest.approx(0.0, abs=1e-6) and "clipfrac" not in logs
+
+
+def test_policy_diagnostics_hand_computed(batch):
+    algo = with_collection_actor(build("mappo", clip_epsilon=0.1))
+    with torch.no_grad():  # a policy that differs from the collection-time one
+        for p in algo.actor.parameters():
+            p.add_(0.15 * torch.randn_like(p))
+    flat = batch.clone().reshape(-1)
+    d = algo.policy_diagnostics(flat)
+    alive = flat["agents", "alive"]
+    with torch.no_grad():
+        new = algo.actor.get_dist(flat.clone()).log_prob(flat["agents", "action"])
+    lr = (new - flat["agents", "action_log_prob"])[alive].double().numpy()
+    r = np.exp(lr)
+    assert d["approx_kl"] == pytest.approx(float(np.mean((r - 1) - lr)), rel=1e-5)
+    assert d["clipfrac"] == pytest.approx(float(np.mean(np.abs(r - 1) > 0.1)), abs=1e-6)
+    assert d["approx_kl"] > 0 and 0 < d["clipfrac"] < 1
+    # dead slots do not count: poke them and nothing changes
+    poked = flat.clone()
+    poked["agents", "action_log_prob"][~alive] = -50.0
+    assert algo.policy_diagnostics(poked) == d
+
+
+def test_explained_variance_on_a_constructed_batch():
+    target = torch.tensor([[1.0, 2.0, 9.0], [3.0, 5.0, -7.0]]).unsqueeze(-1)
+    value = torch.tensor([[1.5, 1.0, 100.0], [2.0, 6.0, 55.0]]).unsqueeze(-1)
+    alive = torch.tensor([[True, True, False], [True, True, False]])
+    # by hand over the alive slots: y = 1, 2, 3, 5 (mean 2.75, Var 2.1875);
+    # y - v = -0.5, 1, 1, -1 (mean 0.125, Var 0.796875) -> 1 - 0.796875 / 2.1875
+    assert explained_variance(value, target, alive) == pytest.approx(1 - 0.796875 / 2.1875)
+    assert explained_variance(target, target, alive) == pytest.approx(1.0)
+    assert math.isnan(explained_variance(value, torch.ones_like(target), alive))
+    assert explained_variance(value, target, torch.zeros_like(alive)) is None
+
+
+def test_explained_variance_uses_the_values_before_the_update(batch):
+    algo = build("maa2c")
+    ref = prepare_batch(batch.clone(), 0.05)
+    with torch.no_grad():
+        v = algo.critic(ref.clone())["agents", "state_value"]  # the critic before any step
+        algo.gae(ref)
+    alive = ref["agents", "alive"]
+    y = ref["agents", "value_target"].squeeze(-1)[alive].double().numpy()
+    vv = v.squeeze(-1)[alive].double().numpy()
+    want = 1 - np.var(y - vv) / np.var(y)
+    logs = algo.update(batch.clone())
+    assert logs["explained_variance"] == pytest.approx(want, rel=1e-5, abs=1e-6)
+    with torch.no_grad():  # and not the critic after it
+        v_after = algo.critic(ref.clone())["agents", "state_value"].squeeze(-1)[alive]
+    after = 1 - np.var(y - v_after.double().numpy()) / np.var(y)
+    assert after != pytest.approx(want, rel=1e-6)

@@ -387,7 +387,8 @@ def test_planner_categories_over_http(fake_llm):
     assert by[0].error is None and by[0].action == IDLE and by[0].turns == 2, by[0]
     assert [t["name"] for t in by[0].tool_calls] == ["conflict_check", "lane_query"]
     assert all(t["ok"] for t in by[0].tool_calls) and "lane is clear" in by[0].reason
-    assert by[1].action == SLOWER and by[1].parse_source == "mention"
+    # "I will slow down." names no Final Answer: refused by default, taken only with loose_parse
+    assert by[1].action is None and by[1].error == "unparseable"
     assert by[2].action is None and by[2].error == "bad_response"
     assert by[3].action is None and by[3].error == "unavailable_action" and by[3].proposed == LANE_RIGHT
     assert by[4].error == "http_500"
@@ -408,6 +409,11 @@ def test_planner_categories_over_http(fake_llm):
     assert all(not b.get("tools") for b in no_tools)
     assert "Action: <tool>" in no_tools[0]["messages"][0]["content"]
 
+    fake_llm.responder = scripted(CASES_A)
+    loose = {r.slot: r for r in Planner(fake_client(fake_llm), max_turns=3, use_tools=True,
+                                        loose_parse=True).plan(sc)}
+    assert loose[1].action == SLOWER and loose[1].parse_source == "mention"
+
 
 def test_teacher_counts_fallbacks_by_category(fake_llm, caplog):
     pytest.importorskip("ldpd.teacher.safety_checker", reason="the Safety Checker is not available")
@@ -427,18 +433,18 @@ def test_teacher_counts_fallbacks_by_category(fake_llm, caplog):
     finally:
         del os.environ["LDPD_TEST_SECRET_KEY"]
     for d in (d1, d2):
-        assert d.fallback.tolist() == [False, False, True, True, True, True]
+        assert d.fallback.tolist() == [False, True, True, True, True, True]
         assert d.valid.all() and (d.action >= 0).all()
         assert all(sc.action_mask[i, d.action[i]] for i in range(6))
     st = teacher.stats_dict()
-    assert st["teacher/fallbacks"] == 8 and st["teacher/cav_decisions"] == 12
-    for cat in ("bad_response", "unavailable_action", "http_500", "timeout"):
+    assert st["teacher/fallbacks"] == 10 and st["teacher/cav_decisions"] == 12
+    for cat in ("unparseable", "bad_response", "unavailable_action", "http_500", "timeout"):
         assert st[f"teacher/fallback/{cat}"] == 2, cat
     assert st["teacher/requests"] == fake_llm.count == 14  # slot 0: 2 turns, others 1, twice
     assert st["teacher/tokens"] > 0 and "teacher/cost" in st and "teacher/latency_s" in st
     assert "teacher/cache_hits" in st and "teacher/corrections" in st
     logged = [r.getMessage() for r in caplog.records if r.name == "ldpd.teacher.teacher"]
-    assert len(logged) == 4  # once per category, not per step
+    assert len(logged) == 5  # once per category, not per step
     blob = json.dumps(st) + " ".join(d1.reasoning + d2.reasoning) + " ".join(r.getMessage() for r in caplog.records)
     assert "sk-very-secret" not in blob and "sk-very-secret" not in repr(teacher)
 
@@ -466,7 +472,7 @@ def test_expert_provider_matches_rule(use_tools):
     from ldpd.teacher.expert import expert_action
     from ldpd.teacher.teacher import Teacher
 
-    teacher = Teacher({"model": "ldpd_expert/v1", "safety_check": False, "use_tools": use_tools})
+    teacher = Teacher({"model": "ldpd_expert/v1", "use_tools": use_tools}, safety={"teacher": False})
     checked = 0
     for scenario, seed, steps in ((1, 1, 0), (1, 2, 12), (2, 3, 20), (2, 4, 30)):
         sc = env_scene(scenario, cavs=4, hvs=4, seed=seed, steps=steps)
@@ -532,9 +538,9 @@ def test_teacher_config_validation():
     with pytest.raises(ValueError, match="unknown teacher config"):
         Teacher({"modle": "x"})
     with pytest.raises(ValueError, match="epsilon"):
-        Teacher({"epsilon": 1.5, "safety_check": False})
+        Teacher({"epsilon": 1.5}, safety={"teacher": False})
     # config files / OmegaConf str fields hand booleans over as strings
-    assert Teacher({"use_tools": "True", "safety_check": False}).planner.use_tools is True
-    assert Teacher({"use_tools": "false", "safety_check": False}).planner.use_tools is False
+    assert Teacher({"use_tools": "True"}, safety={"teacher": False}).planner.use_tools is True
+    assert Teacher({"use_tools": "false"}, safety={"teacher": False}).planner.use_tools is False
     with pytest.raises(ValueError, match="use_tools"):
-        Teacher({"use_tools": "sometimes", "safety_check": False})
+        Teacher({"use_tools": "sometimes"}, safety={"teacher": False})

@@ -5,13 +5,14 @@ from omegaconf import OmegaConf
 from tensordict import TensorDict
 
 from ldpd.config import TeacherConfig
-from ldpd.envs import make_env
-from ldpd.teacher.transform import attach_teacher, teacher_transform
+from ldpd.environment import SerialMergeEnv, make_env, teacher_transform
+from ldpd.teacher.transform import make_teacher
 
 
 def test_teacher_over_two_envs_asks_only_about_reset_envs():
-    env = attach_teacher(make_env(1, "easy", num_envs=2, seed=0),  # a ParallelEnv: made serial
-                         OmegaConf.structured(TeacherConfig(kind="expert")))
+    env = make_env(1, "easy", num_envs=2, seed=0,  # parallel=True, but a teacher keeps them here
+                   teacher=make_teacher(OmegaConf.structured(TeacherConfig(kind="expert"))))
+    assert isinstance(env.base_env, SerialMergeEnv)
     t = teacher_transform(env)
     td = env.reset()
     assert t.teacher.stats_dict()["teacher/decisions"] == 2  # one decision per env

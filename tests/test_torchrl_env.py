@@ -5,7 +5,8 @@ import torch
 from tensordict import TensorDict
 from torchrl.envs.utils import check_env_specs
 
-from ldpd.envs import ConfigError, make_env
+from ldpd.environment import make_env
+from ldpd.envs import ConfigError
 
 
 def test_check_env_specs_and_keys():
@@ -69,3 +70,34 @@ def test_make_env_errors():
         make_env(1, "easy", num_envs=0)
     with pytest.raises(ConfigError, match="backend='gpu'"):
         make_env(1, "easy", backend="gpu")
+
+
+def test_per_env_interface_of_one_highway_env():
+    """MergeTorchEnv's per-env interface (batch of one): num_envs, scenario, density, spec_road,
+    scenes / scene, counts, and episode_end = the last step's info["episode"]."""
+    from ldpd.envs.torchrl_env import MergeTorchEnv
+
+    env = MergeTorchEnv({"scenario": 1, "density": "medium"})
+    env.set_seed(2)
+    td = env.reset()
+    assert env.num_envs == 1 and (env.scenario, env.density) == (1, "medium")
+    assert env.spec_road is env.env.spec_road
+    (scene,) = env.scenes()
+    assert scene.vid.tolist() == env.scene().vid.tolist() == env.scenes([0])[0].vid.tolist()
+    n_cav, n_hv = env.counts()
+    assert (n_cav.tolist(), n_hv.tolist()) == ([env.env.n_cav], [env.env.n_hv])
+    with pytest.raises(IndexError, match="out of range 0..0"):
+        env.scenes([1])
+    while True:
+        td["agents", "action"] = torch.ones(env.n_agents, dtype=torch.int64)  # IDLE
+        td = env.step(td)
+        if td["next", "done"].item():
+            break
+        td = td["next"]
+    ep = env.last_info["episode"]
+    end = env.episode_end(0)
+    assert end is not ep and end.keys() == ep.keys()
+    assert all(end[k] == ep[k] for k in ep if k != "avg_pet")  # avg_pet may be NaN
+    m = env.episode_end(0, td["next", "episode"])  # values of the done step's tensordict
+    assert m["steps"] == ep["steps"] and m["reward"] == pytest.approx(ep["reward"], rel=1e-6)
+    assert {k: type(v) for k, v in m.items()} == {k: type(v) for k, v in ep.items()}

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from ldpd.envs import make_env
+from ldpd.environment import make_env
 from ldpd.envs.config import ConfigError
 from ldpd.sim import SimState
 from ldpd.sim.batched import BatchedMergeEnv
@@ -104,8 +104,8 @@ def test_load_state_and_worker_errors():
             env.load_state(2, SimState.from_env(big))
         with pytest.raises(IndexError, match="out of range 0..2"):
             env.scene(3)
-        with pytest.raises(NotImplementedError, match="workers"):
-            env.observation()
+        with pytest.raises(AttributeError, match="lives in the workers"):
+            env.observation()  # the array-level API exists in the workers only
     finally:
         env.close()
     assert not any(p.is_alive() for p in env.__dict__.get("_procs", []))
@@ -132,16 +132,16 @@ def test_teacher_and_recorder_on_workers_match_one_process(tmp_path):
     from omegaconf import OmegaConf
 
     from ldpd.config import TeacherConfig
+    from ldpd.environment import teacher_transform
     from ldpd.record import list_episodes, load_episode
-    from ldpd.teacher.transform import attach_teacher, teacher_transform
+    from ldpd.teacher.transform import make_teacher
 
     cfg = OmegaConf.structured(TeacherConfig(kind="expert"))
     runs = {}
     for workers in (1, 2):
         run_dir = tmp_path / f"w{workers}"
-        env = attach_teacher(make_env(1, "easy", num_envs=2, seed=4, backend="batched",
-                                      workers=workers,
-                                      record={"run_dir": run_dir, "train_every": 1}), cfg)
+        env = make_env(1, "easy", num_envs=2, seed=4, backend="batched", workers=workers,
+                       record={"run_dir": run_dir, "train_every": 1}, teacher=make_teacher(cfg))
         td = env.reset()
         adv = [td["agents", "teacher_action"].clone()]
         for _ in range(6):
@@ -253,3 +253,37 @@ def test_workers_leave_ctrl_c_to_the_parent():
     finally:
         env.close()
 
+
+
+def test_per_env_interface_is_the_one_of_one_process():
+    """counts, scenes(None) and episode_end(b) on each done step through the workers equal the
+    single-process env's; the worker env holds no simulation state of its own."""
+    one = BatchedMergeEnv(CFG, num_envs=5, seed=6)
+    many = WorkerBatchedEnv(CFG, num_envs=5, workers=2, seed=6)
+    try:
+        assert not isinstance(many, BatchedMergeEnv) and not hasattr(many, "st")
+        assert many.num_envs == one.num_envs == 5 and many.spec_road == one.spec_road
+        rng = np.random.default_rng(3)
+        ta, tb = one.reset(), many.reset()
+        ended = 0
+        for _ in range(30):
+            for a, b in zip(one.counts([3, 1]), many.counts([3, 1])):
+                assert np.array_equal(a, b)
+            assert [s.x.tolist() for s in one.scenes()] == [s.x.tolist() for s in many.scenes()]
+            m = ta["agents", "action_mask"].numpy()
+            act = torch.from_numpy(np.argmax(np.where(m, rng.gumbel(size=m.shape), -np.inf), -1))
+            ta["agents", "action"], tb["agents", "action"] = act, act.clone()
+            oa, ta = one.step_and_maybe_reset(ta)
+            ob, tb = many.step_and_maybe_reset(tb)
+            # step_and_maybe_reset has reset the done envs: their metrics are in the tensordict
+            for b in oa["next", "done"].reshape(-1).nonzero().reshape(-1).tolist():
+                ended += 1
+                assert _same(oa["next", "episode"][b], ob["next", "episode"][b])
+        assert ended > 0
+        one.step(ta.set(("agents", "action"), torch.ones(5, one.n_agents, dtype=torch.int64)))
+        many.step(tb.set(("agents", "action"), torch.ones(5, one.n_agents, dtype=torch.int64)))
+        for b in range(5):  # the episode so far, from the arrays of the env's owner
+            ea, eb = one.episode_end(b), many.episode_end(b)
+            assert ea.keys() == eb.keys() and str(ea) == str(eb)
+    finally:
+        many.close()

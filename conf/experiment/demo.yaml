@@ -7,5 +7,5 @@ train:
   eval_episodes: 5
 eval:
   seeds: [0, 20, 40, 60, 80, 100, 120, 140, 160, 180]
-teacher:
+teaching:
   episodes: 150

@@ -5,5 +5,5 @@ train:
   episodes: 20000
   eval_every: 200
   eval_episodes: 3
-teacher:
+teaching:
   episodes: 2000

@@ -8,7 +8,7 @@ train:
   steps_per_batch: 50
 eval:
   seeds: [0, 20]
-teacher:
+teaching:
   episodes: 3
 record:
   train_every: 2

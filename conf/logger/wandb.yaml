@@ -1,4 +1,3 @@
-# Logs the same metrics to wandb; offline (no account needed) unless WANDB_MODE / a key says
-# otherwise.
+# Logs the same metrics to wandb (project logger.project, default ldpd); offline (no account
+# needed) unless WANDB_MODE / a key says otherwise.
 kind: wandb
-project: ldpd

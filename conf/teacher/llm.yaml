@@ -3,5 +3,4 @@
 kind: llm
 model: openai/gpt-4o-mini
 timeout_s: 30
-num_retries: 1
 cache_dir: ${oc.env:HOME}/.cache/ldpd/llm

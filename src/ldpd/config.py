@@ -1,19 +1,45 @@
-"""Experiment configuration: dataclass schemas in Hydra's ConfigStore, values in ``conf/`` YAML.
+"""Experiment configuration: dataclass schemas (types and defaults) in Hydra's ConfigStore.
 
-The schema types every key (Hydra rejects an unknown key or a wrongly typed value); ``check``
-adds the range checks a type cannot express, before any work starts, with a message naming the
-key and what is allowed.
+Every key, its type and its default are defined here, once; ``conf/`` YAML picks options (which
+teacher, which logger, which experiment budget) and sets what an option changes. Hydra rejects
+an unknown key or a wrongly typed value (a choice outside its Enum, with the allowed values);
+``check`` adds the range checks a type cannot express, before any work starts, with a message
+naming the key and what is allowed.
+
+The config tree, as a user types it (``python -m ldpd.run algo=mappo teaching.episodes=500``):
+
+* ``algo``: one schema per algorithm (``ALGORITHMS``: name -> (config class, Algorithm class));
+  ``algo=NAME`` picks it, so ``algo.kfac.lr`` exists with ``algo=maacktr`` only;
+* ``teacher``: the teacher's own settings (``TeacherConfig``: model, client, planner, the
+  Observation Enhancer's and the expert model's parameters);
+* ``teaching``: the teaching schedule (``TeachingConfig``: episodes, lambda0, who executes,
+  gradient steps while teaching);
+* ``safety``: the one Safety Checker config (``SafetyConfig``), for the teacher's checker
+  (``safety.teacher``) and the students' shield (``safety.students``);
+* ``env``, ``train``, ``eval``, ``logger``, ``record`` and the plain top-level values.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Optional
 
-ALGOS = ("maa2c", "mappo", "maacktr", "ldpd")
-TEACHER_KINDS = ("none", "expert", "llm")
-EXECUTE = ("teacher", "student")
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+from ldpd.envs.config import validate_config
+from ldpd.schema import ExperimentConfigError, nested_config, plain  # noqa: F401  (re-exported)
+from ldpd.students.config import (ALGORITHMS, AlgoConfig, KFACConfig, LDPDConfig,  # noqa: F401
+                                  MAA2CConfig, MAACKTRConfig, MAPPOConfig, algo_config,
+                                  algo_schema)
+from ldpd.teacher.config import (USE_TOOLS, CacheMode, Execute, FollowUp,  # noqa: F401
+                                 SafetyConfig, TeacherConfig, TeacherKind, TeachingConfig,
+                                 use_tools_value)
+from ldpd.teacher.enhancer import EnhancerConfig
+from ldpd.teacher.expert import ExpertConfig
+
 LOGGERS = ("csv", "wandb")
 
 
@@ -26,38 +52,9 @@ def conf_dir() -> Path:
     raise FileNotFoundError("ldpd's conf/ directory was not found next to the package")
 
 
-@dataclass
-class KFACConfig:
-    lr: float = 0.25
-    momentum: float = 0.9
-    stat_decay: float = 0.99
-    damping: float = 1e-2
-    kl_clip: float = 1e-3
-    Ts: int = 1
-    Tf: int = 10
-
-
-@dataclass
-class AlgoConfig:
-    name: str = "maa2c"
-    gamma: float = 0.99
-    gae_lambda: float = 0.95
-    lr: float = 5e-4  # actor
-    critic_lr: float = 5e-4
-    rms_eps: float = 1e-5
-    rms_alpha: float = 0.99
-    entropy_coeff: float = 0.01
-    critic_coeff: float = 1.0
-    max_grad_norm: float = 5.0
-    hidden: list = field(default_factory=lambda: [128, 128])
-    reward_scale: float = 0.05  # the lineage trains on reward / 20
-    epochs: int = 1
-    minibatches: int = 1
-    clip_epsilon: float = 0.2
-    normalize_advantage: bool = False
-    kfac: KFACConfig = field(default_factory=KFACConfig)
-
-
+# ----------------------------------------------------------------------------------------------
+# the rest of a run
+# ----------------------------------------------------------------------------------------------
 @dataclass
 class EnvConfig:
     backend: str = "highway"
@@ -85,32 +82,6 @@ class EvalConfig:
 
 
 @dataclass
-class TeacherConfig:
-    kind: str = "none"
-    model: str = "ldpd_expert/v1"
-    api_base: Optional[str] = None
-    api_key_env: Optional[str] = None
-    episodes: int = 2000  # teaching phase (paper: the first 2 000 of 20 000)
-    lambda0: float = 10.0
-    execute: str = "teacher"  # whose action drives the env while teaching
-    # Gradient steps per batch while teaching (epochs x minibatches). The paper's Algorithm 2
-    # updates the students inside the time-step loop of the teaching phase; one update per
-    # 100-step batch is far too few to imitate the teacher before the first evaluations.
-    update_epochs: int = 4
-    update_minibatches: int = 4
-    epsilon: float = 0.01
-    timeout_s: float = 10.0
-    num_retries: int = 1
-    max_requests: Optional[int] = None
-    cache_dir: Optional[str] = None
-    cache_mode: str = "readwrite"
-    max_turns: int = 4
-    use_tools: str = "auto"
-    safety_check: bool = True
-    n_step: int = 5
-
-
-@dataclass
 class LoggerConfig:
     kind: str = "csv"
     project: str = "ldpd"
@@ -126,11 +97,13 @@ class RecordConfig:
 
 @dataclass
 class Config:
-    algo: AlgoConfig = field(default_factory=AlgoConfig)
+    algo: AlgoConfig = MISSING  # the `algo` group picks one of ALGORITHMS' schemas
     env: EnvConfig = field(default_factory=EnvConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     teacher: TeacherConfig = field(default_factory=TeacherConfig)
+    teaching: TeachingConfig = field(default_factory=TeachingConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
     logger: LoggerConfig = field(default_factory=LoggerConfig)
     record: RecordConfig = field(default_factory=RecordConfig)
     scenario: int = 1
@@ -138,7 +111,6 @@ class Config:
     seed: int = 0
     threads: int = 1
     device: str = "cpu"
-    safety_check: bool = False  # students use the Safety Checker while exploring
     resume: Optional[str] = None
     checkpoint: Optional[str] = None  # ldpd.evaluate
     driver: Optional[str] = None  # ldpd.evaluate: expert | llm drives every CAV itself
@@ -146,41 +118,72 @@ class Config:
 
 
 def register() -> None:
-    from hydra.core.config_store import ConfigStore
-
-    ConfigStore.instance().store(name="ldpd_schema", node=Config)
-
-
-class ExperimentConfigError(ValueError):
-    """A bad experiment setting; the message names the key and the allowed values."""
+    """The root schema as ``ldpd_schema``, and each algorithm's as option ``algo=NAME``."""
+    cs = ConfigStore.instance()
+    cs.store(name="ldpd_schema", node=Config)
+    for name, (schema, _) in ALGORITHMS.items():
+        cs.store(group="algo", name=name, node=schema)
 
 
-def _positive(cfg: Any, path: str, allow_zero: bool = False) -> None:
+# ----------------------------------------------------------------------------------------------
+# checks
+# ----------------------------------------------------------------------------------------------
+def _get(cfg: Any, path: str) -> Any:
     v = cfg
     for part in path.split("."):
         v = getattr(v, part)
+    return v
+
+
+def _positive(cfg: Any, path: str, allow_zero: bool = False) -> None:
+    v = _get(cfg, path)
     if v is None or isinstance(v, bool) or (v < 0 if allow_zero else v <= 0):
         raise ExperimentConfigError(f"{path}={v!r}: must be {'>= 0' if allow_zero else '> 0'}")
 
 
+def _choice(path: str, value: Any, allowed) -> None:
+    if value not in allowed:
+        raise ExperimentConfigError(
+            f"{path}={value!r}: allowed values are {', '.join(map(str, allowed))}")
+
+
+POSITIVE = ("algo.lr", "algo.critic_lr", "algo.rms_eps", "algo.max_grad_norm",
+            "algo.reward_scale", "algo.epochs", "algo.minibatches", "algo.clip_epsilon",
+            "algo.kfac.lr", "algo.kfac.damping", "algo.kfac.kl_clip", "algo.kfac.Ts",
+            "algo.kfac.Tf", "train.episodes", "train.steps_per_batch", "train.eval_every",
+            "train.eval_episodes", "env.num_envs", "env.workers", "threads",
+            "teaching.update_epochs", "teaching.update_minibatches", "teacher.timeout_s",
+            "teacher.max_turns", "teacher.max_tokens", "teacher.concurrency", "safety.n_step",
+            "safety.margin_cap")
+NON_NEGATIVE = ("algo.entropy_coeff", "algo.critic_coeff", "teaching.episodes",
+                "teaching.lambda0", "teacher.epsilon", "teacher.num_retries",
+                "teacher.temperature", "safety.noise_std", "record.train_every")
+
+
+def _present(cfg: Any, path: str) -> bool:
+    head, _, leaf = path.rpartition(".")
+    try:
+        node = _get(cfg, head) if head else cfg
+    except AttributeError:
+        return False
+    return leaf in node
+
+
 def check(cfg: Any) -> None:
     """Range checks that types cannot express. ``cfg`` is the composed DictConfig."""
-    from ldpd.envs.config import validate_config
-
+    unknown_keys(cfg)
     a = cfg.algo
-    if a.name not in ALGOS:
-        raise ExperimentConfigError(f"algo.name={a.name!r}: allowed values are {', '.join(ALGOS)}")
-    for key in ("algo.lr", "algo.critic_lr", "algo.rms_eps", "algo.max_grad_norm",
-                "algo.reward_scale", "algo.epochs", "algo.minibatches", "algo.clip_epsilon",
-                "algo.kfac.lr", "algo.kfac.damping", "algo.kfac.kl_clip", "algo.kfac.Ts",
-                "algo.kfac.Tf", "train.episodes", "train.steps_per_batch", "train.eval_every",
-                "train.eval_episodes", "env.num_envs", "env.workers", "threads"):
-        _positive(cfg, key)
-    for key in ("teacher.update_epochs", "teacher.update_minibatches"):
-        _positive(cfg, key)
-    for key in ("algo.entropy_coeff", "algo.critic_coeff", "teacher.episodes",
-                "teacher.lambda0", "teacher.epsilon", "record.train_every"):
-        _positive(cfg, key, allow_zero=True)
+    schema = algo_schema(a.name)
+    if OmegaConf.get_type(a) is not schema:
+        raise ExperimentConfigError(
+            f"algo.name={a.name!r} on the {OmegaConf.get_type(a).__name__} schema: pick the "
+            f"algorithm with algo=NAME ({', '.join(ALGORITHMS)}), not algo.name")
+    for key in POSITIVE:
+        if _present(cfg, key):
+            _positive(cfg, key)
+    for key in NON_NEGATIVE:
+        if _present(cfg, key):
+            _positive(cfg, key, allow_zero=True)
     if not 0 < a.gamma <= 1:
         raise ExperimentConfigError(f"algo.gamma={a.gamma!r}: must be in (0, 1]")
     if not 0 <= a.gae_lambda <= 1:
@@ -188,12 +191,21 @@ def check(cfg: Any) -> None:
     if not list(a.hidden) or any(int(h) <= 0 for h in a.hidden):
         raise ExperimentConfigError(f"algo.hidden={list(a.hidden)!r}: positive layer sizes")
     t = cfg.teacher
-    if t.kind not in TEACHER_KINDS:
-        raise ExperimentConfigError(
-            f"teacher.kind={t.kind!r}: allowed values are {', '.join(TEACHER_KINDS)}")
-    if t.execute not in EXECUTE:
-        raise ExperimentConfigError(
-            f"teacher.execute={t.execute!r}: allowed values are {', '.join(EXECUTE)}")
+    _choice("teacher.kind", t.kind, list(TeacherKind))
+    _choice("teacher.cache_mode", t.cache_mode, list(CacheMode))
+    _choice("teaching.execute", cfg.teaching.execute, list(Execute))
+    use_tools_value(t.use_tools)
+    if not t.epsilon < 1:
+        raise ExperimentConfigError(f"teacher.epsilon={t.epsilon!r}: must be in [0, 1)")
+    if t.max_requests is not None and t.max_requests < 0:
+        raise ExperimentConfigError(f"teacher.max_requests={t.max_requests!r}: must be >= 0")
+    _check_nested(t.enhancer, EnhancerConfig, "teacher.enhancer")
+    _check_nested(t.expert, ExpertConfig, "teacher.expert")
+    s = cfg.safety
+    _choice("safety.follow_up", s.follow_up, list(FollowUp))
+    if len(s.weights) != 3:
+        raise ExperimentConfigError(f"safety.weights={list(s.weights)!r}: three weights "
+                                    "(a1, a2, a3)")
     if cfg.logger.kind not in LOGGERS:
         raise ExperimentConfigError(
             f"logger.kind={cfg.logger.kind!r}: allowed values are {', '.join(LOGGERS)}")
@@ -213,8 +225,53 @@ def check(cfg: Any) -> None:
     validate_config(env_overrides(cfg))
 
 
-def env_overrides(cfg: Any) -> dict:
-    from omegaconf import OmegaConf
+def unknown_keys(node: Any, path: str = "") -> None:
+    """Hydra's ``+key=value`` adds a key even to a typed node; a key its schema does not have
+    is an error here, with the keys that node allows."""
+    if not isinstance(node, DictConfig):
+        return
+    schema = OmegaConf.get_type(node)
+    if not (dataclasses.is_dataclass(schema) and isinstance(schema, type)):
+        return  # a plain dict node (env.overrides: the env checks its own keys)
+    allowed = [f.name for f in dataclasses.fields(schema)]
+    for key in node.keys():
+        full = f"{path}{key}"
+        if key not in allowed:
+            raise ExperimentConfigError(
+                f"{full}: not a key of {schema.__name__} ({path.rstrip('.') or 'the config'}); "
+                f"allowed: {', '.join(allowed)}")
+        unknown_keys(node._get_node(key), f"{full}.")
 
+
+def _check_nested(node: Any, cls: type, path: str) -> None:
+    """The dataclass's own checks (``__post_init__``), with the key in the message."""
+    try:
+        nested_config(node, cls)
+    except (TypeError, ValueError) as e:
+        raise ExperimentConfigError(f"{path}: {e}") from None
+
+
+def env_overrides(cfg: Any) -> dict:
     over = OmegaConf.to_container(cfg.env.overrides, resolve=True) if cfg.env.overrides else {}
     return {"scenario": cfg.scenario, "density": cfg.density, **over}
+
+
+def compose_config(overrides: list[str]):
+    """The config ``python -m ldpd.run OVERRIDES...`` trains with, checked (Hydra's compose
+    API), for scripts and benchmarks that build a ``Trainer`` themselves."""
+    from hydra import compose, initialize_config_dir  # hydra's global state: only when asked
+    from hydra.core.global_hydra import GlobalHydra
+
+    register()
+    GlobalHydra.instance().clear()
+    with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+        cfg = compose(config_name="config", overrides=list(overrides))
+    resolve_implied(cfg)
+    check(cfg)
+    return cfg
+
+
+def resolve_implied(cfg: Any) -> None:
+    """What the paper's names imply: ``algo=ldpd`` brings the teacher (expert unless chosen)."""
+    if cfg.algo.name == "ldpd" and cfg.teacher.kind == "none":
+        cfg.teacher.kind = "expert"

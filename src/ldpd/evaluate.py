@@ -18,9 +18,20 @@ import sys
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 
 import hydra  # noqa: E402
+import torch  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
-from ldpd.config import conf_dir, register  # noqa: E402
+from ldpd.config import ExperimentConfigError, algo_config, check, conf_dir, register  # noqa: E402
+from ldpd.envs.config import ConfigError  # noqa: E402
+from ldpd.evaluation import run_episodes, run_episodes_batched, student_act, summarise  # noqa: E402
+from ldpd.record import RunRecorder  # noqa: E402
+from ldpd.teacher.llm import LLMSetupError  # noqa: E402
+from ldpd.teacher.transform import make_teacher  # noqa: E402
+from ldpd.trainer import (build_env, build_students, load_checkpoint, quiet_libraries,  # noqa: E402
+                          resolve_device, seed_everything, warn_fallbacks, write_json)
+from ldpd.vocab import (ACTION, ACTION_MASK, IDLE, TEACHER_ACTION, TEACHER_CORRECTED,  # noqa: E402
+                        TEACHER_VALID)
 
 register()
 log = logging.getLogger("ldpd")
@@ -28,50 +39,63 @@ DRIVERS = ("expert", "llm", "random")
 
 
 def _overridden(keys: tuple[str, ...]) -> bool:
-    from hydra.core.hydra_config import HydraConfig
-
     return any(o.split("=", 1)[0].lstrip("+~") in keys for o in HydraConfig.get().overrides.task)
 
 
-def teacher_act(teacher):
-    """The teacher drives every CAV; a slot without a usable answer cruises (IDLE)."""
-    import torch
+class TeacherDriver:
+    """The teacher drives every CAV; a slot without a usable answer cruises (IDLE). Its
+    ``reasoning(b)`` is what the recorder shows with each frame."""
 
-    def act(td, env):
-        d = teacher.decide(env.env.scene())
+    def __init__(self, teacher):
+        self.teacher = teacher
+        self._reasoning: list[str] | None = None
+
+    def reasoning(self, b: int = 0) -> list[str] | None:
+        return self._reasoning
+
+    def __call__(self, td, env):
+        d = self.teacher.decide(env.scenes([0])[0])
         action = torch.as_tensor(d.action, dtype=torch.int64)
         valid = torch.as_tensor(d.valid, dtype=torch.bool)
-        td.set(("agents", "action"), torch.where(valid, action, torch.ones_like(action)))
+        td.set(ACTION, torch.where(valid, action, torch.full_like(action, IDLE)))
         # what the recorder shows as the teacher's advice
-        td.set(("agents", "teacher_action"), action)
-        td.set(("agents", "teacher_valid"), valid)
-        td.set(("agents", "teacher_corrected"), torch.as_tensor(d.corrected, dtype=torch.bool))
-        act.last_reasoning = list(d.reasoning)
+        td.set(TEACHER_ACTION, action)
+        td.set(TEACHER_VALID, valid)
+        td.set(TEACHER_CORRECTED, torch.as_tensor(d.corrected, dtype=torch.bool))
+        self._reasoning = list(d.reasoning)
         return td
-
-    return act
 
 
 def random_act(seed: int):
     """Uniformly random valid actions (the learning check's baseline)."""
-    import torch
-
     gen = torch.Generator().manual_seed(seed)
 
     def act(td, env):
-        mask = td.get(("agents", "action_mask")).float()
-        td.set(("agents", "action"), torch.multinomial(mask, 1, generator=gen).squeeze(-1))
+        mask = td.get(ACTION_MASK).float()
+        td.set(ACTION, torch.multinomial(mask, 1, generator=gen).squeeze(-1))
         return td
 
     return act
 
 
-def evaluate(cfg: DictConfig, run_dir: str) -> dict:
-    from ldpd.config import check
-    from ldpd.evaluation import run_episodes, student_act, summarise
-    from ldpd.trainer import (build_env, build_students, load_checkpoint, quiet_libraries,
-                              seed_everything, write_json)
+def _llm_settings(cfg: DictConfig) -> None:
+    """``driver=llm`` drives with the ``llm`` teacher's settings (conf/teacher/llm.yaml: timeout,
+    cache, ...), under whatever ``teacher.*`` the command line set, and needs a real model."""
+    given = {o.split("=", 1)[0].lstrip("+~").split(".", 1)[1]
+             for o in HydraConfig.get().overrides.task
+             if o.lstrip("+~").startswith("teacher.")}
+    if cfg.teacher.kind != "llm":
+        defaults = OmegaConf.load(conf_dir() / "teacher" / "llm.yaml")
+        for key, value in defaults.items():
+            if key not in given:
+                cfg.teacher[key] = value
+    if str(cfg.teacher.model).split("/", 1)[0] == "ldpd_expert":
+        raise ValueError(f"driver=llm with teacher.model={cfg.teacher.model}: that is the offline "
+                         "expert (use driver=expert); give the LLM, e.g. teacher.model=openai/<name> "
+                         "teacher.api_base=http://127.0.0.1:8080/v1")
 
+
+def evaluate(cfg: DictConfig, run_dir: str) -> dict:
     if (cfg.checkpoint is None) == (cfg.driver is None):
         raise ValueError("give exactly one of checkpoint=PATH or driver=expert|llm")
     seed_everything(int(cfg.seed), int(cfg.threads))
@@ -85,14 +109,17 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             cfg.scenario = trained["scenario"]
         if not _overridden(("density",)):
             cfg.density = trained["density"]
-        cfg.algo = OmegaConf.merge(cfg.algo, trained["algo"])
+        cfg.algo = algo_config(trained["algo"])
         check(cfg)
-        env = build_env(cfg, 1, int(cfg.seed), backend="highway")
+        device = resolve_device(str(cfg.device))
         if cfg.env.backend == "batched":  # all seeds at once on the batched backend
-            env = build_env(cfg, len(cfg.eval.seeds), int(cfg.seed), backend="batched")
-        algo = build_students(cfg, env)
+            env = build_env(cfg, len(cfg.eval.seeds), int(cfg.seed), backend="batched",
+                            device=device)
+        else:
+            env = build_env(cfg, 1, int(cfg.seed), backend="highway")
+        algo = build_students(cfg, env, device)
         algo.actor.load_state_dict(state["algo"]["actor"])
-        act = student_act(algo.actor, bool(cfg.eval.deterministic))
+        act = student_act(algo.actor, bool(cfg.eval.deterministic), device)
         name = trained["algo"]["name"]
         extra = {"checkpoint": str(cfg.checkpoint), "trained_on": {
             "scenario": trained["scenario"], "density": trained["density"],
@@ -103,24 +130,22 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         if cfg.driver == "expert":
             cfg.teacher.kind, cfg.teacher.model = "expert", "ldpd_expert/v1"
         elif cfg.driver == "llm":
-            cfg.teacher.kind = "llm"
+            _llm_settings(cfg)
         check(cfg)
         env = build_env(cfg, 1, int(cfg.seed), backend="highway")
         if cfg.driver == "random":
             act = random_act(int(cfg.seed))
         else:
-            from ldpd.teacher.transform import make_teacher
-
-            teacher = make_teacher(cfg.teacher)
-            act = teacher_act(teacher)
+            teacher = make_teacher(cfg.teacher, cfg.safety, int(cfg.seed))
+            log.info("driver: %s, model %s%s", cfg.driver, cfg.teacher.model,
+                     f" at {cfg.teacher.api_base}" if cfg.teacher.api_base else "")
+            act = TeacherDriver(teacher)
         name = f"driver_{cfg.driver}"
     recorder = None
     if cfg.env.backend == "batched":
         if cfg.checkpoint is None:
             raise ValueError("env.backend=batched evaluates checkpoints only (drivers run on "
                              "the highway backend)")
-        from ldpd.evaluation import run_episodes_batched
-
         episodes = run_episodes_batched(env, act, list(cfg.eval.seeds))
         result = {"algo": name, "scenario": int(cfg.scenario), "density": str(cfg.density),
                   "seed": int(cfg.seed), "backend": "batched", **summarise(episodes), **extra}
@@ -128,17 +153,21 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         write_json(os.path.join(run_dir, "eval_episodes.json"), episodes)
         return result
     if cfg.record.enabled:
-        from ldpd.record import RunRecorder
-
         recorder = RunRecorder(run_dir)
-        recorder.start_run(OmegaConf.to_container(cfg, resolve=True), env.env.spec_road.to_dict())
+        recorder.start_run(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
+                           env.spec_road.to_dict())
     episodes = run_episodes(env, act, list(cfg.eval.seeds), recorder=recorder, phase="eval")
     if recorder is not None:
         recorder.close()
     result = {"algo": name, "scenario": int(cfg.scenario), "density": str(cfg.density),
               "seed": int(cfg.seed), **summarise(episodes), **extra}
     if teacher is not None:
-        result["teacher"] = teacher.stats_dict()
+        stats = teacher.stats_dict()
+        # next to success: how much of the driving was the model's own answer
+        result["model"] = str(cfg.teacher.model)
+        result["fallback_rate"] = float(stats.get("teacher/fallback_rate", 0.0))
+        warn_fallbacks(result["fallback_rate"], str(cfg.teacher.model))
+        result["teacher"] = stats
     write_json(os.path.join(run_dir, "eval.json"), result)
     write_json(os.path.join(run_dir, "eval_episodes.json"), episodes)
     return result
@@ -146,16 +175,14 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
 
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
-    from hydra.core.hydra_config import HydraConfig
-
-    from ldpd.config import ExperimentConfigError
-    from ldpd.envs.config import ConfigError
-
     run_dir = HydraConfig.get().runtime.output_dir
     try:
         result = evaluate(cfg, run_dir)
     except (ConfigError, ExperimentConfigError, FileNotFoundError, ValueError) as e:
         print(f"ldpd.evaluate: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    except LLMSetupError as e:  # every request would fail the same way: stop, say why
+        print(f"ldpd.evaluate: error: the driver's LLM ({e.category}): {e}", file=sys.stderr)
         sys.exit(2)
     log.info("eval.json: %s", result)
     return result

@@ -1,8 +1,10 @@
 """Evaluation as the paper does it: whole episodes on fixed seeds, metrics aggregated.
 
-``run_episodes`` drives a single ``MergeTorchEnv`` with any ``act(td, env) -> td`` (a student
-policy, or the teacher driving every CAV), records each episode to MCAP when given a recorder,
-and returns the env's per-episode metrics. ``summarise`` turns those into the paper's numbers.
+``run_episodes`` drives a one-env backend (``ldpd.environment.make_env(num_envs=1)``) with any
+``act(td, env) -> td`` (a student policy, or a driver such as the teacher driving every CAV),
+records each episode to MCAP when given a recorder, and returns the env's per-episode metrics
+(``env.episode_end(0)``). A driver with a ``reasoning(b)`` method has its text recorded with
+each frame. ``summarise`` turns the metrics into the paper's numbers.
 """
 
 from __future__ import annotations
@@ -13,77 +15,52 @@ from typing import Callable
 import numpy as np
 import torch
 from tensordict import TensorDict
+from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
+
+from ldpd.record.frames import make_frame
+from ldpd.vocab import DONE, EPISODE, EPISODE_SEED, REWARD
 
 Act = Callable[[TensorDict, object], TensorDict]
 
 
-def student_act(actor, deterministic: bool = True) -> Act:
-    from torchrl.envs.utils import ExplorationType, set_exploration_type
-
+def student_act(actor, deterministic: bool = True, device: str | torch.device = "cpu") -> Act:
+    """The student policy as a driver; it runs on ``device`` whatever device the env is on."""
+    device = torch.device(device)
     mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
 
     def act(td, env):
         with torch.no_grad(), set_exploration_type(mode):
-            return actor(td)
+            if td.device == device:
+                return actor(td)
+            return actor(td.to(device)).to(td.device)
 
     return act
 
 
-def make_frame(scene, td: TensorDict, reward: torch.Tensor,
-               reasoning: list[str] | None = None) -> dict:
-    """One MCAP frame (ldpd.record's format): the agents' observation, mask and action at a
-    decision step, the reward it earned, and the vehicles as that step left them (``scene``, so
-    a crash shows in the episode's last frame)."""
-    agents = td.get("agents")
-    rows = scene.agent_vehicle
-    vehicle_id = np.where(rows >= 0, scene.vid[np.clip(rows, 0, None)] if scene.n else -1, -1)
-    frame = {
-        "step": int(scene.step),
-        "t": float(scene.t),
-        "vehicles": scene.frame(),
-        "agents": {
-            "vehicle_id": vehicle_id.astype(np.int64),
-            "observation": agents.get("observation").numpy(),
-            "action_mask": agents.get("action_mask").numpy(),
-            "action": agents.get("action").numpy().astype(np.int64),
-            "reward": reward.reshape(-1).numpy().astype(np.float64),
-            "alive": agents.get("alive").numpy(),
-        },
-    }
-    if ("agents", "teacher_action") in td.keys(True) and bool(
-            td.get(("agents", "teacher_valid")).any()):
-        frame["teacher"] = {
-            "action": agents.get("teacher_action").numpy().astype(np.int64),
-            "corrected": agents.get("teacher_corrected").numpy()
-            if "teacher_corrected" in agents.keys() else np.zeros(len(vehicle_id), bool),
-            "reasoning": list(reasoning) if reasoning else [""] * len(vehicle_id),
-        }
-    return frame
-
-
 def run_episodes(env, act: Act, seeds, recorder=None, phase: str = "eval",
                  episode_offset: int = 0, meta: dict | None = None) -> list[dict]:
-    """Play one episode per seed; returns each episode's metrics (env's ``info['episode']``)."""
-    from torchrl.envs.utils import step_mdp
-
+    """Play one episode per seed; returns each episode's metrics (``env.episode_end(0)``)."""
+    reasoning = getattr(act, "reasoning", None)
     out = []
-    base = env.env  # the MergeEnv under the TorchRL wrapper
     for k, seed in enumerate(seeds):
-        td = env.reset(TensorDict({"episode_seed": torch.tensor([int(seed)])}, []))
-        recording = recorder is not None and recorder.start_episode(
-            episode_offset + k, {"seed": int(seed), "phase": phase, "scenario": env.scenario,
-                                 "density": env.density, "n_cav": base.n_cav,
-                                 "n_hv": base.n_hv, **(meta or {})})
+        td = env.reset(TensorDict({EPISODE_SEED: torch.tensor([int(seed)])}, []))
+        recording = False
+        if recorder is not None:
+            n_cav, n_hv = env.counts([0])
+            recording = recorder.start_episode(
+                episode_offset + k, {"seed": int(seed), "phase": phase, "scenario": env.scenario,
+                                     "density": env.density, "n_cav": int(n_cav[0]),
+                                     "n_hv": int(n_hv[0]), **(meta or {})})
         while True:
             td = act(td, env)
             td = env.step(td)
             if recording:
-                recorder.log_step(make_frame(base.scene(), td, td.get(("next", "agents", "reward")),
-                                             getattr(act, "last_reasoning", None)))
-            if bool(td.get(("next", "done"))):
+                recorder.log_step(make_frame(env.scenes([0])[0], td, td.get(("next", *REWARD)),
+                                             reasoning(0) if reasoning is not None else None))
+            if bool(td.get(("next", DONE))):
                 break
             td = step_mdp(td)
-        metrics = dict(env.last_info["episode"])
+        metrics = env.episode_end(0)
         metrics["seed"] = int(seed)
         if recording:
             recorder.end_episode(metrics)
@@ -113,18 +90,16 @@ def summarise(episodes: list[dict]) -> dict:
 def run_episodes_batched(env, act: Act, seeds) -> list[dict]:
     """The same protocol on the batched backend: every seed is one env of the batch, all played
     at once; each env's metrics are taken on its first done step (later steps are ignored)."""
-    from torchrl.envs.utils import step_mdp
-
     B = env.batch_size[0]
     if B != len(seeds):
         raise ValueError(f"the batched env has {B} envs for {len(seeds)} seeds")
-    td = env.reset(TensorDict({"episode_seed": torch.as_tensor(list(seeds)).reshape(B, 1)}, [B]))
+    td = env.reset(TensorDict({EPISODE_SEED: torch.as_tensor(list(seeds)).reshape(B, 1)}, [B]))
     out: list[dict | None] = [None] * B
     while any(o is None for o in out):
         td = act(td, env)
         td = env.step(td)
-        done = td.get(("next", "done")).reshape(-1)
-        ep = td.get(("next", "episode"))
+        done = td.get(("next", DONE)).reshape(-1)
+        ep = td.get(("next", EPISODE))
         for b in done.nonzero().reshape(-1).tolist():
             if out[b] is None:
                 m = {k: float(ep.get(k)[b]) for k in ep.keys()}

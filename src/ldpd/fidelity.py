@@ -9,8 +9,8 @@
     batched env's reward / observation / mask vs MergeEnv's. Mismatches are classified by whether
     an HV's MOBIL decision differs (the threshold-sensitive part of the dynamics).
 (b) whole episodes: the same episode seeds on both backends (the batched env spawns episode
-    ``e`` exactly as ``MergeEnv.reset(seed=e)``), a fixed scripted policy (``rule_policy``: merge left when allowed, keep
-    a gap, cruise near 20-25 m/s), N episodes
+    ``e`` exactly as ``MergeEnv.reset(seed=e)``: ``ldpd.envs.spawn``), a fixed scripted policy
+    (``rule_policy``: merge left when allowed, keep a gap, cruise near 20-25 m/s), N episodes
     per scenario x density: collision rate, success rate, average speed, PET with 95% intervals,
     and the number of episodes whose metrics agree pair by pair.
 """
@@ -23,9 +23,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 
-SCENARIOS = (1, 2)
-DENSITIES = ("easy", "medium", "hard")
+from ldpd.envs.config import DENSITIES, SCENARIOS
+from ldpd.envs.merge import MergeEnv
+from ldpd.sim import SimState
+from ldpd.sim.batched import BatchedMergeEnv
+from ldpd.vocab import FASTER, IDLE, LANE_LEFT, SLOWER
 
 
 def _valid(rng, mask):
@@ -33,12 +37,6 @@ def _valid(rng, mask):
 
 
 def one_step(scenario: int, density: str, n_steps: int, seed: int, backend: str = "numpy"):
-    import torch
-
-    from ldpd.envs.merge import MergeEnv
-    from ldpd.sim import SimState
-    from ldpd.sim.batched import BatchedMergeEnv
-
     out = {"n": 0, "ok": 0, "mobil": 0, "other": 0, "obs_mask_reward_ok": 0, "dpos": 0.0,
            "dv": 0.0}
     for term_on in ("cav_crash", "never"):
@@ -88,8 +86,6 @@ def rule_policy(obs: np.ndarray, mask: np.ndarray) -> np.ndarray:
     change left when allowed (merging), else slow down when a vehicle is ahead in the same lane
     within 25 m, else speed up to 25 m/s... i.e. FASTER only below the 4th target speed, else
     IDLE. Deterministic, so equal observations give equal actions."""
-    from ldpd.envs.merge import FASTER, IDLE, LANE_LEFT, SLOWER
-
     pres = obs[..., 1:, 0] > 0
     dx, dy = obs[..., 1:, 1] * 150.0, obs[..., 1:, 2] * 12.0
     close = (pres & (dx > 0) & (dx < 25.0) & (np.abs(dy) < 2.0)).any(axis=-1)
@@ -112,9 +108,6 @@ def _ci(vals):
 
 def episodes(scenario: int, density: str, n: int, seed0: int = 0):
     """n episodes of ``rule_policy`` on both backends from the same episode seeds."""
-    from ldpd.envs.merge import MergeEnv
-    from ldpd.sim.batched import BatchedMergeEnv
-
     cfg = {"scenario": scenario, "density": density}
     seeds = np.arange(seed0, seed0 + n, dtype=np.int64)
     t0 = time.perf_counter()

@@ -19,6 +19,11 @@ import re
 import sys
 from pathlib import Path
 
+from ldpd.record import list_episodes, load_episode, recover
+from ldpd.record.errors import RecordError
+from ldpd.record.reader import _ranges, resolve_files
+from ldpd.record.render import write_frame, write_video
+
 PROG = "ldpd.replay"
 
 
@@ -101,22 +106,16 @@ def _num(v: str) -> bool:
 
 
 def _pick_episode(path, episode):
-    from ldpd.record import list_episodes
-
     if episode is not None:
         return episode
     infos = list_episodes(path)
     eps = sorted({i.episode for i in infos})
     if len(eps) == 1:
         return eps[0]
-    from ldpd.record.reader import _ranges
-
     raise _Error(f"--episode is required: {path} holds episodes {_ranges(eps)}")
 
 
 def _run(a) -> int:
-    from ldpd.record import list_episodes, load_episode, recover
-
     path = a.path
     if a.recover:
         if a.episode is not None or a.frame is not None:
@@ -125,7 +124,6 @@ def _run(a) -> int:
         if p.is_dir():
             if a.out:
                 raise _Error("--out with --recover needs one input file, not a directory")
-            from ldpd.record.reader import resolve_files
 
             parts = [f for f in resolve_files(p) if f.name.endswith(".mcap.part")]
             if not parts:
@@ -174,7 +172,6 @@ def _run(a) -> int:
         raise _Error(f"--out {a.out}: directory {out.parent} does not exist")
     episode = _pick_episode(path, a.episode)
     ep = load_episode(path, episode)
-    from ldpd.record.render import write_frame, write_video
 
     kw = dict(width=a.width, camera=a.camera, window=a.window)
     if ext == ".png":
@@ -202,7 +199,6 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as e:  # one line, no traceback (LDPD_DEBUG=1 shows it)
         if os.environ.get("LDPD_DEBUG"):
             raise
-        from ldpd.record.errors import RecordError
 
         if isinstance(e, (RecordError, _Error)):
             msg = str(e)

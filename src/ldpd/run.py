@@ -14,9 +14,14 @@ import sys
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 
 import hydra  # noqa: E402
+from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
-from ldpd.config import conf_dir, register  # noqa: E402
+from ldpd.config import (ExperimentConfigError, check, conf_dir, register,  # noqa: E402
+                         resolve_implied)
+from ldpd.envs.config import ConfigError  # noqa: E402
+from ldpd.teacher.llm import LLMSetupError  # noqa: E402
+from ldpd.trainer import Trainer, resolve_device  # noqa: E402
 
 register()
 log = logging.getLogger("ldpd")
@@ -24,11 +29,9 @@ log = logging.getLogger("ldpd")
 
 def prepare(cfg: DictConfig) -> None:
     """Validate, and resolve what the paper's names imply (algo=ldpd brings the teacher)."""
-    from ldpd.config import check
-
-    if cfg.algo.name == "ldpd" and cfg.teacher.kind == "none":
-        cfg.teacher.kind = "expert"
+    resolve_implied(cfg)
     check(cfg)
+    resolve_device(str(cfg.device))  # device=cuda on a machine without one: say so now
 
 
 def fail(err: Exception) -> None:
@@ -38,23 +41,20 @@ def fail(err: Exception) -> None:
 
 @hydra.main(config_path=str(conf_dir()), config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
-    from hydra.core.hydra_config import HydraConfig
-
-    from ldpd.envs.config import ConfigError
-    from ldpd.config import ExperimentConfigError
-
     try:
         prepare(cfg)
     except (ConfigError, ExperimentConfigError) as e:
         fail(e)
-    from ldpd.trainer import Trainer
-
     run_dir = HydraConfig.get().runtime.output_dir
     try:
         trainer = Trainer(cfg, run_dir)
     except (FileNotFoundError, ValueError) as e:
         fail(e)
-    result = trainer.train()
+    try:
+        result = trainer.train()
+    except LLMSetupError as e:  # every request would fail the same way: stop, say why
+        trainer.close()
+        fail(f"the teacher's LLM ({e.category}): {e}")
     log.info("run directory: %s", run_dir)
     log.info("result: %s", result)
     return result

@@ -21,8 +21,20 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
+from torchrl.collectors import Collector
 
-from ldpd.config import env_overrides
+from ldpd.config import ExperimentConfigError, env_overrides
+from ldpd.environment import make_env, make_policy, teacher_transform
+from ldpd.evaluation import run_episodes, student_act, summarise
+from ldpd.loggers import CSVLogger, Loggers, WandbLogger
+from ldpd.record import RunRecorder
+from ldpd.students.algorithms import make_algorithm
+from ldpd.students.distill import kl_weight
+from ldpd.students.networks import make_actor, make_critic
+from ldpd.teacher.teacher import make_safety_checker
+from ldpd.teacher.transform import make_teacher
+from ldpd.vocab import ACTION_MASK, DONE, EPISODE, OBSERVATION, STATE
 
 log = logging.getLogger("ldpd")
 
@@ -40,38 +52,47 @@ def seed_everything(seed: int, threads: int = 1) -> None:
     torch.set_num_threads(int(threads))
 
 
-def build_env(cfg, num_envs: int, seed: int, teacher_cfg=None, record: dict | None = None,
-              backend: str | None = None):
-    from ldpd.envs import make_env
+def resolve_device(name: str) -> torch.device:
+    """``device=cpu|cuda|cuda:N``: where the students (and the batched backend) run."""
+    try:
+        device = torch.device(name)
+    except (RuntimeError, TypeError):
+        raise ExperimentConfigError(f"device={name!r}: allowed values are cpu, cuda, cuda:N") from None
+    if device.type not in ("cpu", "cuda"):
+        raise ExperimentConfigError(f"device={name!r}: allowed values are cpu, cuda, cuda:N")
+    if device.type == "cuda":
+        if not torch.cuda.is_available():
+            raise ExperimentConfigError(f"device={name!r}: torch sees no GPU here "
+                                        "(torch.cuda.is_available() is False); use device=cpu")
+        if device.index is not None and device.index >= torch.cuda.device_count():
+            raise ExperimentConfigError(
+                f"device={name!r}: only {torch.cuda.device_count()} GPU(s) here")
+    return device
 
-    over = env_overrides(cfg)
+
+def build_env(cfg, num_envs: int, seed: int, teacher=None, record: dict | None = None,
+              backend: str | None = None, device: torch.device | str = "cpu"):
+    """The run's env from its config (``ldpd.environment.make_env`` does the building)."""
     backend = backend or cfg.env.backend
-    # The teacher reads every env's full scene: keep the envs in this process then (the
-    # batched backend is one in-process env; the teacher reads env b through a view of it).
-    parallel = bool(cfg.env.parallel) and teacher_cfg is None and not cfg.safety_check
+    # The teacher and the shield read every env's full scene: keep highway envs in this process.
+    parallel = bool(cfg.env.parallel) and teacher is None and not cfg.safety.students
     workers = int(cfg.env.workers) if backend == "batched" else 1
     if workers > num_envs:  # e.g. env.workers=2 with env.num_envs=1: one env per worker at most
         log.warning("env.workers=%d > %d envs: using %d worker(s)", workers, num_envs, num_envs)
         workers = num_envs
-    env = make_env(num_envs=num_envs, seed=seed, parallel=parallel, backend=backend,
-                   record=record, workers=workers, **over)
-    if teacher_cfg is not None:
-        from ldpd.teacher.transform import attach_teacher
-
-        env = attach_teacher(env, teacher_cfg)
-    return env
+    return make_env(num_envs=num_envs, seed=seed, parallel=parallel, backend=backend,
+                    record=record, workers=workers, teacher=teacher,
+                    device=str(device) if backend == "batched" else "cpu", **env_overrides(cfg))
 
 
-def build_students(cfg, env):
-    from ldpd.students.algorithms import ALGORITHMS
-    from ldpd.students.networks import make_actor, make_critic
-
-    obs_shape = tuple(env.observation_spec["agents", "observation"].shape[-2:])
-    state_shape = tuple(env.observation_spec["state"].shape[-2:])
+def build_students(cfg, env, device: torch.device | str = "cpu"):
+    obs_shape = tuple(env.observation_spec[OBSERVATION].shape[-2:])
+    n_actions = int(env.observation_spec[ACTION_MASK].shape[-1])
+    state_shape = tuple(env.observation_spec[STATE].shape[-2:])
     hidden = [int(h) for h in cfg.algo.hidden]
-    actor = make_actor(obs_shape, 5, hidden)
-    critic = make_critic(state_shape, obs_shape, hidden)
-    return ALGORITHMS[cfg.algo.name](cfg.algo, actor, critic)
+    actor = make_actor(obs_shape, n_actions, hidden).to(device)
+    critic = make_critic(state_shape, obs_shape, hidden).to(device)
+    return make_algorithm(cfg.algo, actor, critic)
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -108,7 +129,7 @@ class Progress:
         self.mode = ("bar" if sys.stderr.isatty() else "log") if mode == "auto" else mode
         self.bar = None
         if self.mode == "bar":
-            from tqdm import tqdm
+            from tqdm import tqdm  # only on a terminal
 
             self.bar = tqdm(total=total, initial=initial, unit="ep", dynamic_ncols=True)
 
@@ -135,17 +156,21 @@ class Trainer:
         (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
         seed_everything(int(cfg.seed), int(cfg.threads))
         quiet_libraries()
+        self.device = resolve_device(str(cfg.device))
         self.teacher_cfg = cfg.teacher if cfg.teacher.kind != "none" else None
         record = None
         if cfg.record.enabled and int(cfg.record.train_every) > 0:
-            from omegaconf import OmegaConf
-
             record = {"run_dir": str(self.run_dir), "train_every": int(cfg.record.train_every),
-                      "config": OmegaConf.to_container(cfg, resolve=True),
+                      "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
                       "episodes_per_file": int(cfg.record.episodes_per_file)}
-        self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), self.teacher_cfg,
-                             record=record)
-        self.algo = build_students(cfg, self.env)
+        teacher = None
+        if self.teacher_cfg is not None:
+            teacher = make_teacher(self.teacher_cfg, cfg.safety, int(cfg.seed))
+            log.info("teacher: model %s%s", self.teacher_cfg.model,
+                     f" at {self.teacher_cfg.api_base}" if self.teacher_cfg.api_base else "")
+        self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), teacher,
+                             record=record, device=self.device)
+        self.algo = build_students(cfg, self.env, self.device)
         # Evaluation is the paper's protocol on the highway-env backend, whatever trains.
         self.eval_env = build_env(cfg, 1, int(cfg.seed) + 1, backend="highway")
         self.episode = 0
@@ -156,31 +181,23 @@ class Trainer:
         self.recorded = 0  # evaluation episodes written to MCAP so far (their file numbers)
         if cfg.resume:
             self._resume(cfg.resume)
-        from ldpd.loggers import CSVLogger, Loggers, WandbLogger
-
         sinks = [CSVLogger(self.run_dir / "metrics.csv")]
         if cfg.logger.kind == "wandb":
-            from omegaconf import OmegaConf
-
             sinks.append(WandbLogger(self.run_dir, cfg.logger.project,
-                                     OmegaConf.to_container(cfg, resolve=True),
+                                     OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
                                      name=self.run_dir.name, mode=cfg.logger.wandb_mode))
         self.loggers = Loggers(sinks)
         self.recorder = self._make_recorder()
 
     # ------------------------------------------------------------------ pieces
     def _config_dict(self) -> dict:
-        from omegaconf import OmegaConf
-
-        return OmegaConf.to_container(self.cfg, resolve=True)
+        return OmegaConf.to_container(self.cfg, resolve=True, enum_to_str=True)
 
     def _make_recorder(self):
         if not self.cfg.record.enabled:
             return None
-        from ldpd.record import RunRecorder
-
         rec = RunRecorder(self.run_dir, episodes_per_file=int(self.cfg.record.episodes_per_file))
-        rec.start_run(self._config_dict(), self.eval_env.env.spec_road.to_dict())
+        rec.start_run(self._config_dict(), self.eval_env.spec_road.to_dict())
         return rec
 
     def _resume(self, path: str) -> None:
@@ -225,17 +242,14 @@ class Trainer:
         return self.wall_offset + time.perf_counter() - self._t0
 
     def kl_weight(self) -> float:
-        from ldpd.students.distill import kl_weight
-
         if self.teacher_cfg is None:
             return 0.0
-        return kl_weight(self.episode, self.teacher_cfg.lambda0, int(self.teacher_cfg.episodes))
+        return kl_weight(self.episode, self.cfg.teaching.lambda0, int(self.cfg.teaching.episodes))
 
     def evaluate(self, seeds, phase: str) -> tuple[dict, list[dict]]:
-        from ldpd.evaluation import run_episodes, student_act, summarise
-
         eps = run_episodes(self.eval_env, student_act(self.algo.actor,
-                                                      bool(self.cfg.eval.deterministic)),
+                                                      bool(self.cfg.eval.deterministic),
+                                                      self.device),
                            seeds, recorder=self.recorder, phase=phase,
                            episode_offset=self.recorded, meta={"train_episode": self.episode})
         self.recorded += len(seeds)
@@ -243,24 +257,18 @@ class Trainer:
 
     # ------------------------------------------------------------------ the loop
     def _policy(self):
-        if self.teacher_cfg is None and not self.cfg.safety_check:
-            return self.algo.actor
-        from ldpd.teacher.transform import TeacherExecutor
-
-        return TeacherExecutor(self.algo.actor, self.cfg.teacher, self.env,
-                               safety_check=bool(self.cfg.safety_check),
-                               n_step=int(self.cfg.teacher.n_step))
+        shield = None
+        if self.cfg.safety.students:  # the students' own actions through the Safety Checker
+            shield = make_safety_checker(self.cfg.safety, int(self.cfg.seed))
+        return make_policy(self.algo.actor, self.env, execute=str(self.cfg.teaching.execute),
+                           shield=shield)
 
     def _set_teaching(self) -> None:
-        from ldpd.teacher.transform import teacher_transform
-
         t = teacher_transform(self.env)
         if t is not None:
             t.active = self.kl_weight() > 0  # off after the teaching phase: no more LLM calls
 
     def train(self) -> dict:
-        from torchrl.collectors import Collector
-
         cfg = self.cfg
         total = int(cfg.train.episodes)
         n_envs = int(cfg.env.num_envs)
@@ -280,8 +288,8 @@ class Trainer:
                 if self.episode >= total:
                     break
                 w = self.kl_weight()  # the schedule at the start of this batch
-                done = batch.get(("next", "done")).squeeze(-1)
-                finished = batch.get(("next", "episode"))[done]
+                done = batch.get(("next", DONE)).squeeze(-1)
+                finished = batch.get(("next", EPISODE))[done]
                 self.episode += int(done.sum())
                 self.frames += batch.numel()
                 self.recent += [{"reward": float(r), "success": float(s)} for r, s in
@@ -289,11 +297,13 @@ class Trainer:
                                     finished.get("success").reshape(-1))]
                 self.recent = self.recent[-50:]
                 steps = {}
-                if w > 0:  # teaching: more gradient steps per batch (see TeacherConfig)
-                    steps = {"epochs": max(int(cfg.algo.epochs), int(cfg.teacher.update_epochs)),
+                if w > 0:  # teaching: more gradient steps per batch (see TeachingConfig)
+                    steps = {"epochs": max(int(cfg.algo.epochs), int(cfg.teaching.update_epochs)),
                              "minibatches": max(int(cfg.algo.minibatches),
-                                                int(cfg.teacher.update_minibatches))}
+                                                int(cfg.teaching.update_minibatches))}
                 last_logs = self.algo.update(batch, kl_weight=w, **steps)
+                if w > 0:
+                    self._teaching_line(progress)
                 self._set_teaching()
                 last_logs["kl_weight"] = w
                 collector.update_policy_weights_()
@@ -345,15 +355,39 @@ class Trainer:
             self.save("best")
 
     def _teacher_stats(self) -> dict:
-        from ldpd.teacher.transform import collect_stats
+        t = teacher_transform(self.env)
+        return t.stats() if t is not None else {}
 
-        return collect_stats(self.env)
+    def _teaching_line(self, progress: Progress) -> None:
+        """One line per batch while teaching: the teacher's requests, latency, fallbacks and
+        the time the teaching phase still needs at this rate."""
+        st = self._teacher_stats()
+        taught = max(min(self.episode, int(self.cfg.teaching.episodes)), 1)
+        per_ep = st.get("teacher/decide_s", 0.0) / taught
+        left = max(int(self.cfg.teaching.episodes) - self.episode, 0)
+        wall = self.wall_s()
+        eta = wall / taught * left
+        requests = ""
+        if "teacher/requests" in st:  # an LLM (the vectorised expert makes no requests)
+            requests = (f"{st['teacher/requests']:.0f} requests "
+                        f"({st['teacher/requests'] / taught:.1f}/episode, mean latency "
+                        f"{st.get('teacher/latency_mean_s', 0.0):.3f} s), ")
+        progress.line(
+            f"teaching {min(self.episode, int(self.cfg.teaching.episodes))}/"
+            f"{int(self.cfg.teaching.episodes)} episodes: {requests}fallbacks "
+            f"{st.get('teacher/fallback_rate', 0.0):.1%}, teacher {per_ep:.2f} s/episode, "
+            f"ETA of the teaching phase {eta / 60:.1f} min")
 
     def final_eval(self) -> dict:
         cfg = self.cfg
         summary, episodes = self.evaluate(list(cfg.eval.seeds), phase="final")
         result = {"algo": cfg.algo.name, "scenario": int(cfg.scenario),
                   "density": str(cfg.density), "seed": int(cfg.seed), **summary}
+        if self.teacher_cfg is not None:  # how much of the teaching was the teacher's own answer
+            st = self._teacher_stats()
+            result["teacher_model"] = str(self.teacher_cfg.model)
+            result["teacher_fallback_rate"] = float(st.get("teacher/fallback_rate", 0.0))
+            warn_fallbacks(result["teacher_fallback_rate"], str(self.teacher_cfg.model))
         write_json(self.run_dir / "eval.json", result)
         write_json(self.run_dir / "eval_episodes.json", episodes)
         return result
@@ -367,6 +401,12 @@ class Trainer:
                 env.close()
             except Exception:  # noqa: BLE001 - closing is best effort at shutdown
                 pass
+
+
+def warn_fallbacks(rate: float, model: str) -> None:
+    if rate > 0.5:
+        log.warning("%.0f%% of the teacher's decisions fell back to the Safety Checker (model "
+                    "%s): the results show the fallback, not the model", 100 * rate, model)
 
 
 def write_json(path: Path, obj) -> None:

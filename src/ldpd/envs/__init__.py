@@ -2,12 +2,12 @@
 
 from .config import ACTIONS, DENSITIES, SCENARIOS, ConfigError, validate_config
 
-__all__ = ["ACTIONS", "DENSITIES", "SCENARIOS", "ConfigError", "validate_config", "make_env",
-           "MergeEnv", "MergeTorchEnv"]
+__all__ = ["ACTIONS", "DENSITIES", "SCENARIOS", "ConfigError", "validate_config", "MergeEnv",
+           "MergeTorchEnv"]
 
 
 def __getattr__(name):  # lazy: torch/torchrl only when the TorchRL env is asked for
-    if name in ("make_env", "MergeTorchEnv"):
+    if name == "MergeTorchEnv":
         from . import torchrl_env
 
         return getattr(torchrl_env, name)

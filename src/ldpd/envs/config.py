@@ -10,13 +10,12 @@ from __future__ import annotations
 import copy
 from typing import Any
 
+from ldpd.vocab import ACTION_LABELS, ACTIONS  # noqa: F401  (re-exported: the env's action names)
+
 SCENARIOS = (1, 2)
 DENSITIES = ("easy", "medium", "hard")
 TERMINATE_ON = ("cav_crash", "any_crash", "never")
 OBS_BACKENDS = ("numpy", "highway")
-ACTIONS = ("LANE_LEFT", "IDLE", "LANE_RIGHT", "FASTER", "SLOWER")
-# The paper's names for the same five actions, in the same order.
-ACTION_LABELS = ("change left", "cruise", "change right", "speed up", "slow down")
 
 # IDM + MOBIL parameters of the HVs (reference.md section 1, lineage values). DISTANCE_WANTED is
 # highway-env's jam distance; the lineage wrote it as 5 m + vehicle length.

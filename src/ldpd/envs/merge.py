@@ -21,13 +21,18 @@ from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.controller import MDPVehicle
 
+from ldpd.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, N_ACTIONS, SLOWER
+
 from . import config as C
 from .metrics import EpisodeStats
+from .reward import agent_rewards, reward_terms
 from .road import build_road, road_spec
 from .scene import CAV, HV, Scene
+from .spawn import draw_episode
 
-N_ACTIONS = len(C.ACTIONS)
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(N_ACTIONS)
+__all__ = ["FASTER", "IDLE", "LANE_LEFT", "LANE_RIGHT", "N_ACTIONS", "OBS_FEATURES", "SLOWER",
+           "STATE_FEATURES", "MergeEnv", "kinematics_rows", "reward_terms", "vehicle_arrays"]
+
 OBS_FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
 STATE_FEATURES = ("presence", "is_cav", "x", "y", "vx", "vy", "cos_h", "sin_h")
 
@@ -39,6 +44,9 @@ class MergeEnv(AbstractEnv):
         # Validate before highway-env merges it silently into its defaults.
         self.cfg = C.validate_config(config)
         self.spec_road = road_spec(self.cfg)
+        # lane codes for the reward: rows of spec_road.lanes, as the batched backend's
+        self._lane_row = {lane.index: i for i, lane in enumerate(self.spec_road.lanes)}
+        self._merge_row = self.spec_road.lane_ids.index(self.spec_road.merge_lane)
         self.n_slots = C.max_agents(self.cfg)
         self.n_state = C.max_vehicles(self.cfg)
         self.PERCEPTION_DISTANCE = float(self.cfg["perception_distance"])
@@ -72,6 +80,7 @@ class MergeEnv(AbstractEnv):
         self.action_space = spaces.MultiDiscrete([N_ACTIONS] * self.n_slots)
         self.observation_type = None
         if self.cfg["observation_backend"] == "highway" and self.cavs:
+            # optional path (observation_backend="highway", for cross-checks): imported on use
             from highway_env.envs.common.observation import KinematicObservation
 
             s = self.cfg["obs_scale"]
@@ -107,18 +116,14 @@ class MergeEnv(AbstractEnv):
                                fast=bool(cfg["fast_road"]))
         self.road.neighbour_vehicles_connected_lanes = bool(
             self.config["neighbour_vehicles_connected_lanes"])
-        lo, hi = C.cav_range(cfg)
-        n_cav = int(rng.integers(lo, hi + 1))
-        lo, hi = C.hv_range(cfg)
-        n_hv = int(rng.integers(lo, hi + 1))
-        slots = self._allocate_slots(n_cav, n_hv, rng)
+        ep = draw_episode(rng, cfg, self.spec_road)  # the batched backend spawns the same
+        n_cav, n_hv = ep["n_cav"], ep["n_hv"]
         net = self.road.network
         self.cavs = []
-        for vid, (kind, lane_id, x) in enumerate(slots):
-            lane_index = self.spec_road.lane(lane_id).index
-            lane = net.get_lane(lane_index)
-            s = x + rng.uniform(-cfg["spawn_noise"], cfg["spawn_noise"])
-            speed = rng.uniform(*cfg["initial_speed"])
+        for vid, (kind, lane_id, s, speed) in enumerate(zip(ep["kind"].tolist(), ep["lane"],
+                                                            ep["s"].tolist(),
+                                                            ep["speed"].tolist())):
+            lane = net.get_lane(self.spec_road.lane(lane_id).index)
             cls = self._cav_class if kind == CAV else self._hv_class
             if kind == CAV:
                 v = cls(self.road, lane.position(s, 0.0), lane.heading_at(s), speed,
@@ -138,38 +143,6 @@ class MergeEnv(AbstractEnv):
         self.stats = EpisodeStats(self.spec_road, len(self._all_vehicles),
                                   float(cfg["vehicle_length"]))
         self.stats.track(self.time, self._all_vehicles, self.road.vehicles)
-
-    def _allocate_slots(self, n_cav: int, n_hv: int, rng) -> list[tuple[int, str, float]]:
-        """CAVs first, split between main road and ramp, random slots without replacement,
-        then HVs in the remaining slots (reference.md section 1)."""
-        cfg, spec = self.cfg, self.spec_road
-        main = [("a-b-0", x) for x in cfg["spawn_main_x"]]
-        if spec.main_lanes == 2:
-            main += [("a-b-1", x) for x in cfg["spawn_ramp_x"]]
-        ramp = [("j-k-0", x) for x in cfg["spawn_ramp_x"]]
-        extra = [(f"a-b-{spec.main_lanes - 1}", x) for x in cfg["spawn_extra_x"]]
-        if n_cav + n_hv > len(main) + len(ramp):
-            main = main + extra
-        if n_cav + n_hv > len(main) + len(ramp):
-            raise C.ConfigError(
-                f"{n_cav} CAVs + {n_hv} HVs do not fit the {len(main) + len(ramp)} spawn slots; "
-                "lower cav_range/hv_range or add spawn_*_x slots")
-        pools = [main, ramp]
-        out: list[tuple[int, str, float]] = []
-        for kind, n in ((CAV, n_cav), (HV, n_hv)):
-            want = [n - n // 2, n // 2]  # main road, ramp
-            # Spill over to the other pool when one is full.
-            for i in (0, 1):
-                excess = want[i] - len(pools[i])
-                if excess > 0:
-                    want[i] -= excess
-                    want[1 - i] += excess
-            for i in (0, 1):
-                idx = rng.choice(len(pools[i]), size=want[i], replace=False) if want[i] else []
-                idx = sorted(int(j) for j in idx)
-                out += [(kind, *pools[i][j]) for j in idx]
-                pools[i] = [p for j, p in enumerate(pools[i]) if j not in set(idx)]
-        return out
 
     # ------------------------------------------------------------------ stepping
     def step(self, action):
@@ -225,31 +198,25 @@ class MergeEnv(AbstractEnv):
 
     # ------------------------------------------------------------------ reward (paper eq. 2)
     def _agent_rewards(self, acting: np.ndarray) -> np.ndarray:
-        cfg = self.cfg
+        """[A] float64: each acting CAV's reward (``ldpd.envs.reward``, the batched backend's
+        definition too) on highway-env's vehicles; 0 for the other slots."""
         out = np.zeros(self.n_slots, dtype=np.float64)
-        merge_lane = self.spec_road.lane(self.spec_road.merge_lane).index
-        lo, hi = cfg["speed_reward_range"]
-        L = self.spec_road.merge_end - self.spec_road.merge_start
-        for i in np.flatnonzero(acting):
-            v = self.cavs[i]
-            hd = self._headway(v)
-            out[i] = reward_terms(
-                crashed=v.crashed, speed=v.speed, headway=hd,
-                on_merge_lane=v.lane_index == merge_lane, x=v.position[0],
-                merge_end=self.spec_road.merge_end, merge_length=L, speed_range=(lo, hi),
-                headway_time=cfg["headway_time"],
-                weights=(cfg["collision_weight"], cfg["speed_weight"], cfg["headway_weight"],
-                         cfg["merge_weight"]))["total"]
+        idx = np.flatnonzero(acting)
+        if idx.size == 0:
+            return out
+        vehicles, egos = self.road.vehicles, [self.cavs[i] for i in idx]
+        row = self._lane_row
+        out[idx] = agent_rewards(
+            np, self.cfg, self.spec_road,
+            ego_x=np.array([v.position[0] for v in egos], dtype=float),
+            ego_lane=np.array([row[v.lane_index] for v in egos], dtype=np.int64),
+            ego_speed=np.array([v.speed for v in egos], dtype=float),
+            ego_crashed=np.array([v.crashed for v in egos], dtype=bool),
+            merge_lane=self._merge_row,
+            x=np.array([v.position[0] for v in vehicles], dtype=float),
+            lane=np.array([row[v.lane_index] for v in vehicles], dtype=np.int64),
+            present=np.ones(len(vehicles), dtype=bool))
         return out
-
-    def _headway(self, ego) -> float:
-        """Gap to the nearest vehicle ahead in the ego lane (lineage: centre to centre)."""
-        hd = float(self.cfg["headway_default"])
-        x = ego.position[0]
-        for v in self.road.vehicles:
-            if v.lane_index == ego.lane_index and v.position[0] > x:
-                hd = min(hd, v.position[0] - x)
-        return hd
 
     # ------------------------------------------------------------------ observation
     def _observe(self) -> np.ndarray:
@@ -370,7 +337,7 @@ class MergeEnv(AbstractEnv):
         if self.render_mode != "rgb_array":
             raise ValueError(f"render_mode={self.render_mode!r}: only 'rgb_array' is supported")
         if self.viewer is None:
-            from highway_env.envs.common.graphics import EnvViewer
+            from highway_env.envs.common.graphics import EnvViewer  # pygame: on first render
 
             self.viewer = EnvViewer(self)
             # highway-env stops drawing under SDL_VIDEODRIVER=dummy, the usual headless setting;
@@ -410,17 +377,3 @@ def kinematics_rows(feats: np.ndarray, pos: np.ndarray, ego: int, lane_x0: float
     if clip:
         out[:, 1:5] = np.clip(out[:, 1:5], -1, 1)
     return out.astype(np.float32)
-
-
-def reward_terms(*, crashed: bool, speed: float, headway: float, on_merge_lane: bool, x: float,
-                 merge_end: float, merge_length: float, speed_range=(10.0, 30.0),
-                 headway_time: float = 1.2, weights=(200.0, 1.0, 4.0, 4.0)) -> dict:
-    """Paper eq. 2 for one CAV: r = w_c r_c + w_s r_s + w_h r_h + w_m r_m."""
-    lo, hi = speed_range
-    r_c = -1.0 if crashed else 0.0
-    r_s = float(np.clip((speed - lo) / (hi - lo), 0.0, 1.0))
-    r_h = min(0.0, float(np.log(headway / (headway_time * speed)))) if speed > 0 else 0.0
-    r_m = -float(np.exp(-((x - merge_end) ** 2) / (10.0 * merge_length))) if on_merge_lane else 0.0
-    w_c, w_s, w_h, w_m = weights
-    total = w_c * r_c + w_s * r_s + w_h * r_h + w_m * r_m
-    return {"collision": r_c, "speed": r_s, "headway": r_h, "merge": r_m, "total": total}

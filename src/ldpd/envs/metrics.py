@@ -185,16 +185,46 @@ class EpisodeStats:
                          self.length, (self.road.merge_start, self.road.merge_end))
 
     def metrics(self, n_cav: int, n_hv: int, steps: int, all_exited: bool) -> dict:
-        pet = self.pet()
-        return {
-            "success": (not self.collision),
-            "collision": self.collision,
-            "avg_speed": self.speed_sum / self.speed_n if self.speed_n else float("nan"),
-            "pet": pet,
-            "avg_pet": float(np.mean(pet)) if pet else float("nan"),
-            "reward": self.reward,
-            "n_cav": n_cav,
-            "n_hv": n_hv,
-            "steps": steps,
-            "all_exited": all_exited,
-        }
+        return episode_metrics(reward=self.reward, collision=self.collision,
+                               avg_speed=average_speed(self.speed_sum, self.speed_n),
+                               pet=self.pet(), n_cav=n_cav, n_hv=n_hv, steps=steps,
+                               all_exited=all_exited)
+
+
+def average_speed(speed_sum, speed_n) -> float:
+    """Mean CAV speed over the alive CAV-steps (m/s), NaN when there were none."""
+    return float(speed_sum) / int(speed_n) if int(speed_n) else float("nan")
+
+
+def _scalar(v):
+    """A python/numpy scalar, or a one-element array or tensor, as a python scalar."""
+    return v.item() if hasattr(v, "item") else v
+
+
+def episode_metrics(*, reward, collision, avg_speed, pet, n_cav, n_hv, steps, all_exited,
+                    success=None, avg_pet=None) -> dict:
+    """The end-of-episode metrics dict, with ``MergeEnv``'s names and types (its
+    ``info["episode"]``; what the recorder writes at an episode's end), for either backend.
+
+    Arguments are python or numpy scalars, or one-element arrays / tensors (e.g. a row of the
+    done step's ``("episode", ...)`` tensordict, float32: ``n_cav`` and ``steps`` are rounded).
+    ``success`` and ``avg_pet`` are derived (``not collision``, the mean of ``pet`` or NaN); a
+    value passed for them, as such a row holds, is ignored.
+
+    Returns ``success``, ``collision``, ``all_exited`` (bool), ``avg_speed``, ``avg_pet``,
+    ``reward`` (float), ``pet`` (list of float), ``n_cav``, ``n_hv``, ``steps`` (int).
+    """
+    pet = [float(p) for p in pet]
+    collision = bool(_scalar(collision))
+    return {
+        "success": not collision,
+        "collision": collision,
+        "avg_speed": float(_scalar(avg_speed)),
+        "pet": pet,
+        "avg_pet": float(np.mean(pet)) if pet else float("nan"),
+        "reward": float(_scalar(reward)),
+        "n_cav": int(round(float(_scalar(n_cav)))),
+        "n_hv": int(round(float(_scalar(n_hv)))),
+        "steps": int(round(float(_scalar(steps)))),
+        "all_exited": bool(_scalar(all_exited)),
+    }

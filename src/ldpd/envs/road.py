@@ -132,6 +132,7 @@ def _fast_classes():
     Profiling a hard scene (16 vehicles) put ~28% of a step in the all-pairs collision loop and
     ~20% in the per-vehicle closest-lane search over every lane; both are numpy here.
     """
+    # highway-env only here: the RoadSpec users (teacher, recorder, array physics) need none
     from highway_env.road.road import Road, RoadNetwork
     from highway_env.utils import wrap_to_pi
 
@@ -170,7 +171,7 @@ def _fast_classes():
                 d = d + np.abs(wrap_to_pi(heading - lane_heading))
             return idx[int(np.argmin(d))]
 
-    from highway_env.road.lane import AbstractLane
+    from highway_env.road.lane import AbstractLane  # (highway-env: see above)
     from highway_env.vehicle.objects import Landmark
 
     class FastRoad(Road):
@@ -234,6 +235,7 @@ def _fast_classes():
 
 def build_road(spec: RoadSpec, np_random, record_history: bool = False, fast: bool = True):
     """A highway-env ``Road`` for the spec, with the obstacle at the end of the merge lane."""
+    # highway-env only here: the RoadSpec users (teacher, recorder, array physics) need none
     from highway_env.road.lane import LineType, SineLane, StraightLane
     from highway_env.road.road import Road, RoadNetwork
     from highway_env.vehicle.objects import Obstacle

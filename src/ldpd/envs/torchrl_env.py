@@ -10,61 +10,155 @@ Keys (A = agent slots, the density's maximum CAV count; K x F observation; S x 8
     ("episode", name) float32 [1] for reward, success, collision, avg_speed, avg_pet, n_cav,
     steps: the finished episode's metrics, set on the step where done is True (0 elsewhere).
 
+The batched backend's envs (``ldpd.sim``) have the same keys with a leading batch dimension:
+:func:`merge_specs` builds the specs of all of them, and :class:`MergeEnvBase` is their common
+base (config-derived attributes, specs, the per-env interface the teacher and recorder use).
+
 A reset draws the episode seed from the env's own generator (``set_seed``), unless the reset
 tensordict carries ``"episode_seed"`` (evaluation on a fixed seed list does that).
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 import torch
-
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISODE_KEYS,
+                        EPISODE_SEED, N_ACTIONS, OBSERVATION, REWARD, STATE, TERMINATED,
+                        TRUNCATED)
+
 from . import config as C
-from .merge import N_ACTIONS, STATE_FEATURES, MergeEnv
+from .merge import OBS_FEATURES, STATE_FEATURES, MergeEnv
+from .metrics import episode_metrics
+from .road import RoadSpec
+from .scene import Scene
 
-EPISODE_KEYS = ("reward", "success", "collision", "avg_speed", "avg_pet", "n_cav", "steps")
+
+def merge_specs(batch_shape, n_agents: int, k_obs: int, n_state: int,
+                device: str | torch.device = "cpu") -> dict[str, Composite]:
+    """The TorchRL specs of an ldpd env of batch ``batch_shape`` (``()`` for ``MergeTorchEnv``,
+    ``(B,)`` for the batched envs): ``observation_spec``, ``action_spec``, ``reward_spec`` and
+    ``done_spec``, each a ``Composite`` of that batch shape, its ``"agents"`` group of shape
+    ``(*batch_shape, n_agents)`` (the keys in the module docstring)."""
+    bs, A = tuple(batch_shape), int(n_agents)
+    ag = (*bs, A)
+
+    def agents(**leaves) -> Composite:
+        return Composite(leaves, shape=ag, device=device)
+
+    return {
+        "observation_spec": Composite({
+            AGENTS: agents(**{
+                OBSERVATION[1]: Unbounded(shape=(*ag, k_obs, len(OBS_FEATURES)),
+                                          dtype=torch.float32, device=device),
+                ACTION_MASK[1]: Binary(n=N_ACTIONS, shape=(*ag, N_ACTIONS), dtype=torch.bool,
+                                       device=device),
+                ALIVE[1]: Categorical(n=2, shape=ag, dtype=torch.bool, device=device)}),
+            STATE: Unbounded(shape=(*bs, n_state, len(STATE_FEATURES)), dtype=torch.float32,
+                             device=device),
+            EPISODE: Composite({k: Unbounded(shape=(*bs, 1), dtype=torch.float32, device=device)
+                                for k in EPISODE_KEYS}, shape=bs, device=device),
+        }, shape=bs, device=device),
+        "action_spec": Composite({AGENTS: agents(**{ACTION[1]: Categorical(
+            n=N_ACTIONS, shape=ag, dtype=torch.int64, device=device)})}, shape=bs, device=device),
+        "reward_spec": Composite({AGENTS: agents(**{REWARD[1]: Unbounded(
+            shape=(*ag, 1), dtype=torch.float32, device=device)})}, shape=bs, device=device),
+        "done_spec": Composite(
+            {k: Categorical(n=2, shape=(*bs, 1), dtype=torch.bool, device=device)
+             for k in (DONE, TERMINATED, TRUNCATED)}, shape=bs, device=device),
+    }
 
 
-class MergeTorchEnv(EnvBase):
+class MergeEnvBase(EnvBase):
+    """What every ldpd TorchRL env shares: ``MergeTorchEnv`` (batch ``[]``), and the batched
+    backend's ``BatchedMergeEnv`` and ``WorkerBatchedEnv`` (batch ``[B]``).
+
+    Attributes: ``cfg`` (the validated env config), ``spec_road`` (the :class:`RoadSpec`),
+    ``scenario``, ``density``, ``n_agents`` (A), ``n_state`` (S), ``k_obs`` (K), ``num_envs``
+    (B; 1 for ``MergeTorchEnv``), and the specs of :func:`merge_specs`.
+
+    The per-env interface (env ``b`` = batch index ``b``; ``MergeTorchEnv`` has only ``b = 0``),
+    what the teacher and the recorder read, the same on every backend:
+
+    * ``scenes(envs=None) -> list[Scene]``: the scenes of those envs in that order (None: all,
+      in batch order); ``scene(b)``: one of them;
+    * ``episode_end(b, episode_td=None) -> dict``: env b's end-of-episode metrics, the dict
+      ``MergeEnv`` puts in ``info["episode"]`` (``ldpd.envs.metrics.episode_metrics``) for the
+      episode that finished on the last step (called at another time: that episode so far);
+      with ``episode_td`` (the done step's ``("episode", ...)`` tensordict, batch ``[B]`` or
+      ``[]``) its values are taken from it, and ``pet``, ``n_hv`` and ``all_exited`` from the env;
+    * ``counts(envs=None) -> (n_cav, n_hv)``: int64 arrays, those envs' current episodes' CAV
+      and HV counts.
+    """
+
     batch_locked = True
+
+    def _configure(self, cfg: dict, spec_road: RoadSpec) -> None:
+        """The config-derived attributes and the specs, for this env's batch size and device."""
+        self.cfg, self.spec_road = cfg, spec_road
+        self.scenario, self.density = cfg["scenario"], cfg["density"]
+        self.n_agents = C.max_agents(cfg)
+        self.n_state = C.max_vehicles(cfg)
+        self.k_obs = int(cfg["obs_vehicles"])
+        specs = merge_specs(self.batch_size, self.n_agents, self.k_obs, self.n_state, self.device)
+        for name, spec in specs.items():
+            setattr(self, name, spec)
+
+    @property
+    def num_envs(self) -> int:
+        return int(self.batch_size.numel())
+
+    def env_indices(self, envs: Sequence[int] | None = None) -> np.ndarray:
+        """envs as an int64 array (None: every env, in batch order); IndexError when one is
+        out of range."""
+        B = self.num_envs
+        if envs is None:
+            return np.arange(B, dtype=np.int64)
+        out = np.asarray([int(b) for b in envs], dtype=np.int64)
+        if out.size and (out.min() < 0 or out.max() >= B):
+            raise IndexError(f"env indices {out.tolist()} out of range 0..{B - 1}")
+        return out
+
+    # ------------------------------------------------------------------ per-env interface
+    def scenes(self, envs: Sequence[int] | None = None) -> list[Scene]:
+        raise NotImplementedError
+
+    def scene(self, b: int = 0) -> Scene:
+        return self.scenes([b])[0]
+
+    def counts(self, envs: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def episode_end(self, b: int = 0, episode_td: TensorDictBase | None = None) -> dict:
+        b = int(self.env_indices([b])[0])
+        m = self._episode_end(b)
+        if episode_td is not None:
+            row = episode_td if episode_td.batch_dims == 0 else episode_td[b]
+            m = episode_metrics(**{**m, **{k: row.get(k) for k in row.keys()}})
+        return m
+
+    def _episode_end(self, b: int) -> dict:
+        """Env b's metrics dict from the env itself (``episode_end`` without a tensordict)."""
+        raise NotImplementedError
+
+
+class MergeTorchEnv(MergeEnvBase):
+    """One ``MergeEnv`` (``self.env``) as a TorchRL env of batch ``[]``, with the per-env
+    interface of :class:`MergeEnvBase` for its one env ``b = 0``: ``scenes()`` is
+    ``[self.env.scene()]``, ``episode_end(0)`` the last step's ``info["episode"]`` (``last_info``),
+    ``counts()`` the episode's ``([n_cav], [n_hv])``."""
 
     def __init__(self, config: dict | None = None, device: str | torch.device = "cpu",
                  render_mode: str | None = None):
         super().__init__(device=device, batch_size=torch.Size([]))
         self.env = MergeEnv(config=config, render_mode=render_mode)
-        cfg = self.env.cfg
-        self.n_agents = self.env.n_slots
-        k, f = self.env.observation_space.shape[1:]
-        A = self.n_agents
-        self.observation_spec = Composite(
-            agents=Composite(
-                observation=Unbounded(shape=(A, k, f), dtype=torch.float32, device=device),
-                action_mask=Binary(n=N_ACTIONS, shape=(A, N_ACTIONS), dtype=torch.bool, device=device),
-                alive=Categorical(n=2, shape=(A,), dtype=torch.bool, device=device),
-                shape=(A,), device=device),
-            state=Unbounded(shape=(self.env.n_state, len(STATE_FEATURES)), dtype=torch.float32,
-                            device=device),
-            episode=Composite({k_: Unbounded(shape=(1,), dtype=torch.float32, device=device)
-                               for k_ in EPISODE_KEYS}, device=device),
-            device=device)
-        self.action_spec = Composite(
-            agents=Composite(action=Categorical(n=N_ACTIONS, shape=(A,), dtype=torch.int64,
-                                                device=device), shape=(A,), device=device),
-            device=device)
-        self.reward_spec = Composite(
-            agents=Composite(reward=Unbounded(shape=(A, 1), dtype=torch.float32, device=device),
-                             shape=(A,), device=device), device=device)
-        self.done_spec = Composite(
-            done=Categorical(n=2, shape=(1,), dtype=torch.bool, device=device),
-            terminated=Categorical(n=2, shape=(1,), dtype=torch.bool, device=device),
-            truncated=Categorical(n=2, shape=(1,), dtype=torch.bool, device=device),
-            device=device)
+        self._configure(self.env.cfg, self.env.spec_road)
         self._rng = np.random.default_rng()
-        self.scenario, self.density = cfg["scenario"], cfg["density"]
         self.last_info: dict = {}
 
     # ------------------------------------------------------------------
@@ -73,16 +167,16 @@ class MergeTorchEnv(EnvBase):
 
     def _obs_td(self, obs: np.ndarray, info: dict, reward: np.ndarray | None = None) -> TensorDict:
         agents = {
-            "observation": torch.from_numpy(obs),
-            "action_mask": torch.from_numpy(info["action_mask"]),
-            "alive": torch.from_numpy(info["alive"]),
+            OBSERVATION[1]: torch.from_numpy(obs),
+            ACTION_MASK[1]: torch.from_numpy(info["action_mask"]),
+            ALIVE[1]: torch.from_numpy(info["alive"]),
         }
         if reward is not None:
-            agents["reward"] = torch.from_numpy(reward).unsqueeze(-1)
+            agents[REWARD[1]] = torch.from_numpy(reward).unsqueeze(-1)
         return TensorDict(
-            {"agents": TensorDict(agents, batch_size=[self.n_agents]),
-             "state": torch.from_numpy(info["state"]),
-             "episode": self._episode_td(info)},
+            {AGENTS: TensorDict(agents, batch_size=[self.n_agents]),
+             STATE: torch.from_numpy(info["state"]),
+             EPISODE: self._episode_td(info)},
             batch_size=[])
 
     def _episode_td(self, info: dict) -> TensorDict:
@@ -95,101 +189,43 @@ class MergeTorchEnv(EnvBase):
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         seed = None
-        if tensordict is not None and "episode_seed" in tensordict.keys():
-            seed = int(tensordict.get("episode_seed").reshape(-1)[0])
+        if tensordict is not None and EPISODE_SEED in tensordict.keys():
+            seed = int(tensordict.get(EPISODE_SEED).reshape(-1)[0])
         if seed is None:
             seed = int(self._rng.integers(0, 2**31 - 1))
         obs, info = self.env.reset(seed=seed)
         self.last_info = info
         td = self._obs_td(obs, info)
-        for key in ("done", "terminated", "truncated"):
+        for key in (DONE, TERMINATED, TRUNCATED):
             td.set(key, torch.zeros(1, dtype=torch.bool))
         return td
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get(("agents", "action")).detach().cpu().numpy().astype(np.int64)
+        action = tensordict.get(ACTION).detach().cpu().numpy().astype(np.int64)
         obs, _team, terminated, truncated, info = self.env.step(action)
         self.last_info = info
         td = self._obs_td(obs, info, reward=info["agent_rewards"])
-        td.set("terminated", torch.tensor([terminated]))
-        td.set("truncated", torch.tensor([truncated]))
-        td.set("done", torch.tensor([terminated or truncated]))
+        td.set(TERMINATED, torch.tensor([terminated]))
+        td.set(TRUNCATED, torch.tensor([truncated]))
+        td.set(DONE, torch.tensor([terminated or truncated]))
         return td
 
-    # ------------------------------------------------------------------ conveniences
-    def scene(self):
+    # ------------------------------------------------------------------ per-env interface
+    def scenes(self, envs: Sequence[int] | None = None) -> list[Scene]:
+        return [self.env.scene() for _ in self.env_indices(envs)]
+
+    def scene(self, b: int = 0) -> Scene:
+        self.env_indices([b])
         return self.env.scene()
+
+    def counts(self, envs: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        n = self.env_indices(envs).size
+        return (np.full(n, self.env.n_cav, dtype=np.int64),
+                np.full(n, self.env.n_hv, dtype=np.int64))
+
+    def _episode_end(self, b: int) -> dict:
+        ep = self.last_info.get("episode")
+        return dict(ep) if ep is not None else self.env.episode_metrics()
 
     def render(self):
         return self.env.render()
-
-
-def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: int | None = None,
-             parallel: bool = True, device: str = "cpu", render_mode: str | None = None,
-             record: dict | None = None, workers: int = 1, **config_overrides):
-    """The TorchRL env the students train on: one ``MergeTorchEnv``, or ``num_envs`` of them in a
-    ``ParallelEnv`` (worker processes) or ``SerialEnv`` (``parallel=False``).
-
-    ``record={"run_dir", "train_every", "config"}`` records every ``train_every``-th episode of
-    each env to MCAP from inside the env (``ldpd.record.transform``); on the batched backend
-    (``backend="batched"``: one ``BatchedMergeEnv`` of ``num_envs`` episodes) batch index b
-    records as worker b does on the highway backend). ``workers=W`` steps a batched env's
-    episodes in W processes (``ldpd.sim.workers``): the same episodes, more cores."""
-    backend = config_overrides.pop("backend", "highway")
-    if backend not in ("highway", "batched"):
-        raise C.ConfigError(f"backend={backend!r}: allowed values are highway, batched")
-    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-        raise C.ConfigError(f"num_envs={num_envs!r}: expected a positive integer")
-    config = {"scenario": scenario, "density": density, **config_overrides}
-    C.validate_config(config)  # fail here, in the caller's process, not inside a worker
-    if isinstance(workers, bool) or not isinstance(workers, int) or workers < 1:
-        raise C.ConfigError(f"workers={workers!r}: expected a positive integer")
-    if workers > 1 and backend != "batched":
-        raise C.ConfigError(f"workers={workers} splits the batched backend over processes; "
-                            "with backend=highway use num_envs and parallel")
-    if backend == "batched":  # one env object stepping num_envs episodes (ldpd.sim.batched)
-        if workers > 1:  # ... in `workers` processes (ldpd.sim.workers)
-            from ldpd.sim.workers import WorkerBatchedEnv
-
-            env = WorkerBatchedEnv(config, num_envs=num_envs, workers=workers, device=device,
-                                   seed=seed)
-        else:
-            from ldpd.sim.batched import BatchedMergeEnv
-
-            env = BatchedMergeEnv(config, num_envs=num_envs, device=device, seed=seed)
-        if record and record.get("train_every"):  # batch index b records as worker b
-            from torchrl.envs import TransformedEnv
-
-            from ldpd.record.transform import RecordTransform
-
-            env = TransformedEnv(env, RecordTransform(
-                record["run_dir"], 0, record["train_every"], record.get("config", {}),
-                record.get("episodes_per_file", 1)))
-        return env
-
-    def creator(worker: int):
-        def create():
-            env = MergeTorchEnv(config, device=device, render_mode=render_mode)
-            if record and record.get("train_every"):
-                from torchrl.envs import TransformedEnv
-
-                from ldpd.record.transform import RecordTransform
-
-                env = TransformedEnv(env, RecordTransform(
-                    record["run_dir"], worker, record["train_every"], record.get("config", {}),
-                    record.get("episodes_per_file", 1)))
-            return env
-
-        return create
-
-    if num_envs == 1:
-        env = creator(0)()
-    else:
-        from torchrl.envs import ParallelEnv, SerialEnv
-
-        cls = ParallelEnv if parallel else SerialEnv
-        kwargs = {"mp_start_method": "fork"} if parallel else {}
-        env = cls(num_envs, [creator(i) for i in range(num_envs)], **kwargs)
-    if seed is not None:
-        env.set_seed(seed)
-    return env

@@ -6,19 +6,12 @@
 * ``python -m ldpd.replay`` is the command line. Format and guarantees: docs/record.md.
 """
 
-from ._codec import ACTIONS
+from ldpd.vocab import ACTIONS  # re-exported: ldpd.record.ACTIONS names the recorded actions
+
 from .errors import RecordError
 from .reader import EpisodeInfo, list_episodes, load_episode, recover
 from .recorder import RunRecorder
-
-
-def __getattr__(name):  # render pulls in PIL; import it only when asked
-    if name in ("render_frame", "write_video", "write_frame"):
-        from . import render
-
-        return getattr(render, name)
-    raise AttributeError(f"module 'ldpd.record' has no attribute {name!r}")
-
+from .render import render_frame, write_frame, write_video  # Pillow loads on first drawing
 
 __all__ = ["ACTIONS", "EpisodeInfo", "RecordError", "RunRecorder", "list_episodes",
            "load_episode", "recover", "render_frame", "write_frame", "write_video"]

@@ -8,6 +8,7 @@ A frame counts only once its ``/vehicles`` message (written last for each step) 
 
 from __future__ import annotations
 
+import math
 import os
 import warnings
 from dataclasses import asdict, dataclass, field
@@ -15,10 +16,13 @@ from pathlib import Path
 from typing import Any, Iterator
 
 from . import _codec
-from ._format import (MAGIC, META_EPISODE, META_FILE, PART_SUFFIX,
-                      RECOVERED_SUFFIX, T_AGENTS, T_CONFIG, T_EP_METRICS, T_EP_START, T_EXTRA,
-                      T_ROAD, T_TEACHER, T_VEHICLES, episode_range_from_name)
+from ._format import (FORMAT_VERSION, MAGIC, META_EPISODE, META_FILE, PART_SUFFIX,
+                      READABLE_VERSIONS, RECOVERED_SUFFIX, T_AGENTS, T_CONFIG, T_EP_METRICS,
+                      T_EP_START, T_EXTRA, T_ROAD, T_TEACHER, T_VEHICLES, episode_range_from_name)
 from .errors import RecordError
+
+# mcap is imported inside the functions that read or write files, as everything heavy in ldpd
+# (ldpd/__init__.py): importing ldpd.record stays light; mcap.writer also loads lz4/zstandard.
 
 OUTCOMES = ("success", "collision", "timeout", "incomplete")
 _PART_TOPICS = {T_AGENTS: "agents", T_TEACHER: "teacher", T_EXTRA: "extra"}
@@ -79,6 +83,20 @@ def _check_magic(path: Path, allow_empty: bool) -> bool:
     if head != MAGIC:
         raise RecordError(f"{path}: not an MCAP file (bad magic bytes)")
     return True
+
+
+def check_version(path: Path, version: Any) -> None:
+    """Raise a RecordError unless ``version`` (a file's format version) is one this reader reads;
+    ``None`` (not recorded) passes."""
+    if version is None:
+        return
+    try:
+        v = int(version)
+    except (TypeError, ValueError):
+        raise RecordError(f"{path}: unreadable recording format version {version!r}") from None
+    if v not in READABLE_VERSIONS:
+        raise RecordError(f"{path}: recording format version {v}; this ldpd reads versions "
+                          f"{', '.join(map(str, READABLE_VERSIONS))} (a newer ldpd wrote it)")
 
 
 def _is_part(path: Path) -> bool:
@@ -162,6 +180,7 @@ class _Scan:
         self.order: list[int] = []
         self.metadata: dict[int, dict] = {}
         self.file_meta: dict | None = None
+        self.version: int | None = None  # the format version, from /run/config
 
     def _ep(self, e: int, ns: int) -> dict:
         ep = self.eps.get(e)
@@ -176,8 +195,13 @@ class _Scan:
             d = _codec.loads(msg.data)
             ep = self._ep(int(d["episode"]), msg.log_time)
             ep["frames"] = max(ep["frames"], int(d["frame"]) + 1)
-            ep["acc"] = d.get("_acc")
+            ep["acc"] = _frame_scalar(d, "_acc")  # in _top when the reward was not finite
             ep["end_ns"] = max(ep["end_ns"], msg.log_time)
+        elif topic == T_CONFIG:
+            d = _codec.loads(msg.data)
+            if self.version is None and d.get("format_version") is not None:
+                check_version(self.path, d["format_version"])
+                self.version = int(d["format_version"])
         elif topic == T_EP_START:
             d = _codec.loads(msg.data)
             ep = self._ep(int(d["episode"]), msg.log_time)
@@ -206,9 +230,11 @@ class _Scan:
                 out.append(_info_from_summary(self.path, s, True, ep["meta"]))
                 continue
             acc = ep["acc"] or [0.0, 0, 0]
+            reward = float(acc[0]) if acc[0] is not None else None
             out.append(EpisodeInfo(
                 file=str(self.path), episode=e, meta=ep["meta"], steps=ep["frames"],
-                reward=float(acc[0]) if acc[0] is not None else None, outcome="incomplete",
+                reward=reward if reward is not None and math.isfinite(reward) else None,
+                outcome="incomplete",
                 collisions=int(acc[1]), teacher_corrections=int(acc[2]), complete=False,
                 t_start_ns=ep["start_ns"], t_end_ns=ep["end_ns"]))
         return out
@@ -236,9 +262,11 @@ def _scan_file(path: Path) -> tuple[list[EpisodeInfo], _Tolerant]:
     for rec in tol.records():
         if isinstance(rec, Message):
             topic = topics.get(rec.channel_id)
-            if topic in (T_VEHICLES, T_EP_START, T_EP_METRICS):
+            if topic in (T_CONFIG, T_VEHICLES, T_EP_START, T_EP_METRICS):
                 try:
                     scan.message(topic, rec)
+                except RecordError:  # a format this reader does not read
+                    raise
                 except Exception:  # a malformed message: skip it, keep the rest
                     continue
         elif isinstance(rec, Channel):
@@ -271,6 +299,7 @@ def _indexed_infos(path: Path) -> list[EpisodeInfo] | None:
         return None
     if file_meta is None:
         return None
+    check_version(path, file_meta.get("format_version"))
     out = []
     for s in eps:
         meta = s.get("meta") or {}
@@ -428,6 +457,7 @@ def load_episode(path: str | os.PathLike, episode: int) -> dict:
     for topic, _, d in _iter_json(f, info):
         if topic == T_CONFIG:
             if config is None:
+                check_version(f, d.get("format_version"))
                 config = _codec.decode(d.get("config"), d.get("_spec", 0))
             continue
         if topic == T_ROAD:
@@ -479,8 +509,9 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike | None = Non
     Copies every schema, channel, message and metadata record that can be read, adds the
     per-episode metadata for episodes whose end was lost (marked incomplete) and finishes the
     file with a summary, so ``mcap.reader.make_reader`` and Foxglove open it with an index.
-    ``path_out`` defaults to ``<stem>.recovered.mcap`` next to the input. Returns
-    ``{"path", "messages", "episodes", "incomplete", "truncated"}``.
+    ``path_out`` defaults to ``<stem>.recovered.mcap`` next to the input. A ``.mcap.part`` that
+    is empty (killed before its first bytes reached the disk) gives a finished file with no
+    episode. Returns ``{"path", "messages", "episodes", "incomplete", "truncated"}``.
     """
     from mcap.records import Channel, Message, Metadata, Schema
     from mcap.writer import CompressionType, Writer
@@ -490,7 +521,9 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike | None = Non
         raise RecordError(f"{src}: no such file or directory")
     if src.is_dir():
         raise RecordError(f"{src}: is a directory; recover takes one .mcap or .mcap.part file")
-    _check_magic(src, allow_empty=False)
+    # A .part a recorder was killed before anything of it reached the disk (empty, or cut in the
+    # magic bytes) holds no episode: it recovers to a finished file with none.
+    _check_magic(src, allow_empty=_is_part(src))
     dst = Path(path_out) if path_out is not None else default_recovered_path(src)
     if dst.resolve() == src.resolve():
         raise RecordError(f"{dst}: output would overwrite the input")
@@ -524,9 +557,11 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike | None = Non
                     w.add_message(cid, rec.log_time, rec.data, rec.publish_time, rec.sequence)
                     n_msgs += 1
                     topic = topics[rec.channel_id]
-                    if topic in (T_VEHICLES, T_EP_START, T_EP_METRICS):
+                    if topic in (T_CONFIG, T_VEHICLES, T_EP_START, T_EP_METRICS):
                         try:
                             scan.message(topic, rec)
+                        except RecordError:  # a format this reader does not read
+                            raise
                         except Exception:
                             pass
                 elif isinstance(rec, Metadata):
@@ -545,10 +580,12 @@ def recover(path_in: str | os.PathLike, path_out: str | os.PathLike | None = Non
                          "collisions": info.collisions,
                          "teacher_corrections": info.teacher_corrections,
                          "t_start_ns": info.t_start_ns, "t_end_ns": info.t_end_ns,
-                         "meta": _codec.to_plain(info.meta)[0]}
+                         "meta": _codec.plain_json(info.meta)}
                     w.add_metadata(META_EPISODE, {"episode": str(info.episode),
                                                   "json": _codec.dumps(s).decode()})
-            w.add_metadata(META_FILE, {"format_version": "1", "recovered": "true",
+            # the messages are copied as they are: the file keeps its format version
+            version = scan.version if scan.version is not None else FORMAT_VERSION
+            w.add_metadata(META_FILE, {"format_version": str(version), "recovered": "true",
                                        "episodes": _codec.dumps([i.episode for i in infos]
                                                                 ).decode(),
                                        "complete": "true"})

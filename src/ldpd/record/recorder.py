@@ -26,8 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from ldpd import __version__
+from ldpd.vocab import action_name
+
 from . import _codec
-from ._codec import ACTIONS
 from ._format import (FORMAT_VERSION, JSON_SCHEMAS, META_EPISODE, META_FILE,
                       PART_SUFFIX, RESERVED, T_AGENTS, T_CONFIG, T_EP_METRICS, T_EP_START,
                       T_EXTRA, T_ROAD, T_SCENE, T_TEACHER, T_TEACHER_LOG, T_TF, T_VEHICLES)
@@ -47,11 +49,7 @@ _RGBA_EDGE = (0.92, 0.92, 0.92, 1.0)
 
 
 def _action_names(actions: Any) -> list[str]:
-    out = []
-    for a in np.asarray(actions).reshape(-1).tolist():
-        a = int(a)
-        out.append(ACTIONS[a] if 0 <= a < len(ACTIONS) else str(a))
-    return out
+    return [action_name(a) for a in np.asarray(actions).reshape(-1).tolist()]
 
 
 def _lane_edges(points: np.ndarray, width: float) -> tuple[np.ndarray, np.ndarray]:
@@ -69,7 +67,7 @@ class _Scene:
     """Builds foxglove.SceneUpdate / Log / FrameTransform bytes (protobuf, foxglove-sdk)."""
 
     def __init__(self) -> None:
-        import foxglove.messages as fm
+        import foxglove.messages as fm  # foxglove-sdk (compiled): only when scene=True
 
         self.fm = fm
         self.c_cav = fm.Color(r=_RGBA_CAV[0], g=_RGBA_CAV[1], b=_RGBA_CAV[2], a=_RGBA_CAV[3])
@@ -82,7 +80,7 @@ class _Scene:
 
     @staticmethod
     def schemas() -> dict[str, Any]:
-        import foxglove.messages as fm
+        import foxglove.messages as fm  # foxglove-sdk (compiled): only when scene=True
 
         return {T_SCENE: fm.SceneUpdate.get_schema(), T_TEACHER_LOG: fm.Log.get_schema(),
                 T_TF: fm.FrameTransform.get_schema()}
@@ -226,7 +224,7 @@ class RunRecorder:
                  chunk_size: int = 64 * 1024, compression: str | None = "zstd", *,
                  train_every: int = 1, scene: bool = True, labels: bool = True,
                  fsync: bool = False, prefix: str = "ep") -> None:
-        from mcap.writer import CompressionType
+        from mcap.writer import CompressionType  # mcap.writer loads lz4/zstandard: on first use
 
         if episodes_per_file < 1:
             raise ValueError(f"episodes_per_file must be >= 1, got {episodes_per_file}")
@@ -270,11 +268,14 @@ class RunRecorder:
             self._end_active_incomplete()
             self._finish_file()
         cfg, cspec = _codec.to_plain(dict(config or {}))
-        rd, rspec = _codec.to_plain(dict(road) if road is not None else None)
         self._config, self._road = config, road
         self._cfg_msg = _codec.dumps({"config": cfg, "_spec": cspec,
                                       "format_version": FORMAT_VERSION})
-        self._road_msg = _codec.dumps({"road": rd, "_spec": rspec})
+        if road is None:  # no road: the message has no "road" (the reader gives back {})
+            self._road_msg = _codec.dumps({"_spec": 0})
+        else:
+            rd, rspec = _codec.to_plain(dict(road))
+            self._road_msg = _codec.dumps({"road": rd, "_spec": rspec})
         self._started = True
         self.stats["seconds"] += time.perf_counter() - t0
 
@@ -345,7 +346,7 @@ class RunRecorder:
             ns = ep["last_ns"] + 1  # keep log times increasing even if t stalls
         idx = ep["frames"]
         head = {"episode": ep["episode"], "frame": idx, "step": _codec.encode(step)[0],
-                "t": _codec.encode(t)[0]}
+                "t": _codec.encode(t)[0]}  # t is finite (its log time is computed above)
         parts = []
         labels: dict[int, str] = {}
 
@@ -421,10 +422,14 @@ class RunRecorder:
             s = _codec.encode(val)[1]
             if s != 0:
                 top[key] = s
+        acc = [ep["reward"], len(ep["crashed"]), ep["corrections"]]
+        if not math.isfinite(acc[0]):  # a NaN/inf running reward: _acc moves into _top's spec
+            top["_acc"] = _codec.to_plain(acc)[1]
         if top:
             msg["_top"] = top
         msg["_parts"] = parts
-        msg["_acc"] = [ep["reward"], len(ep["crashed"]), ep["corrections"]]
+        if "_acc" not in top:
+            msg["_acc"] = acc
         self._write(T_VEHICLES, ns, _codec.dumps(msg), idx)
 
         ep["frames"] = idx + 1
@@ -446,8 +451,11 @@ class RunRecorder:
         summary = self._summary(ep, metrics, complete=True)
         mj, mspec = _codec.to_plain(metrics)
         ns = ep["last_ns"] + 1_000_000
+        # the summary in the message leaves out what is None (reward not finite, no frame), as
+        # its schema says; the ldpd.episode metadata record keeps the nulls
+        shown = {k: v for k, v in summary.items() if v is not None}
         self._write(T_EP_METRICS, ns, _codec.dumps({"episode": ep["episode"], "metrics": mj,
-                                                     "_spec": mspec, "summary": summary}))
+                                                     "_spec": mspec, "summary": shown}))
         self._close_episode(summary, ns)
         done = None
         if len(self._file.episodes) >= self.episodes_per_file:
@@ -528,7 +536,7 @@ class RunRecorder:
                 "outcome": outcome, "collisions": int(num("collisions", len(ep["crashed"]))),
                 "teacher_corrections": int(num("teacher_corrections", ep["corrections"])),
                 "t_start_ns": ep["offset"], "t_end_ns": ep["last_ns"],
-                "meta": _codec.to_plain(ep["meta"])[0]}
+                "meta": _codec.plain_json(ep["meta"])}
 
     def _close_episode(self, summary: dict, end_ns: int) -> None:
         f = self._file
@@ -554,7 +562,7 @@ class RunRecorder:
         f.writer.add_message(f.channels[topic], ns, data, ns, seq)
 
     def _open_file(self, first_episode: int) -> _OpenFile:
-        from mcap.writer import Writer
+        from mcap.writer import Writer  # see __init__
 
         self.dir.mkdir(parents=True, exist_ok=True)
         base = f"{self.prefix}_{first_episode:06d}"
@@ -570,9 +578,7 @@ class RunRecorder:
                     pass
             k += 1
         writer = Writer(fh, chunk_size=self.chunk_size, compression=self.compression)
-        from .. import __version__ as ver
-
-        writer.start(profile="", library=f"ldpd {ver} (ldpd.record, mcap-python)")
+        writer.start(profile="", library=f"ldpd {__version__} (ldpd.record, mcap-python)")
         channels: dict[str, int] = {}
         for topic, (name, data) in JSON_SCHEMAS.items():
             sid = writer.register_schema(name=name, encoding="jsonschema", data=data)

@@ -26,8 +26,12 @@ from typing import Any
 
 import numpy as np
 
-from ._codec import ACTIONS
+from ldpd.vocab import action_name
+
 from .errors import RecordError
+
+# Pillow and imageio-ffmpeg are imported inside the functions that draw or encode: importing
+# ldpd.record (and this module's names) stays light, and imageio-ffmpeg is needed for .mp4 only.
 
 CAV_RGB = (40, 110, 230)
 HV_RGB = (165, 165, 165)
@@ -67,7 +71,7 @@ def _action_name(a: Any) -> str:
         a = int(a)
     except (TypeError, ValueError):
         return str(a)
-    return ACTIONS[a] if 0 <= a < len(ACTIONS) else str(a)
+    return action_name(a)
 
 
 class Renderer:

@@ -1,6 +1,6 @@
 """A batched simulator backend: ``B`` ramp-merge episodes stepped at once by array operations.
 
-``BatchedMergeEnv(EnvBase)``, batch_size ``[B]``, has the keys and specs of
+``BatchedMergeEnv(BatchedEnvBase)``, batch_size ``[B]``, has the keys and specs of
 :class:`ldpd.envs.torchrl_env.MergeTorchEnv` with a leading ``B``::
 
     ("agents", "observation") float32 [B, A, K, F]   ("agents", "action") int64 [B, A]
@@ -18,9 +18,9 @@ same code through :mod:`ldpd.sim.xp`.
 
 Seeds: env seed ``s`` (``set_seed``), env index ``b``, that env's episode counter ``k`` ->
 ``episode_seed = SeedSequence([s, b, k]).generate_state(1)[0] & 0x7FFFFFFF``, and the episode is
-spawned exactly as ``MergeEnv.reset(seed=episode_seed)`` spawns it (same draws in the same
-order, ``MergeEnv._allocate_slots`` itself): the same seed gives the same episode on both
-backends. A reset tensordict carrying ``"episode_seed"`` [B] (or [B, 1]) uses those instead.
+spawned exactly as ``MergeEnv.reset(seed=episode_seed)`` spawns it (``ldpd.envs.spawn``, the
+draws of both backends): the same seed gives the same episode on both backends. A reset
+tensordict carrying ``"episode_seed"`` [B] (or [B, 1]) uses those instead.
 
 Resets are TorchRL's partial resets: ``done`` lives at the root, [B, 1]; the Collector and
 ``rollout(break_when_any_done=False)`` call ``reset`` with a ``"_reset"`` [B, 1] mask and only
@@ -29,30 +29,37 @@ those envs are re-spawned (the others keep their state).
 PET needs every frame's positions: each env records ``x`` and a lane code per frame (a
 ``[B, 301, N]`` buffer) and ``ldpd.envs.metrics.merge_pet_batch`` runs on CPU, once for all the
 envs whose episode ends at a step (``pet=False`` skips it: ``avg_pet`` is then NaN).
+
+The reward (``ldpd.envs.reward``), the specs (``ldpd.envs.torchrl_env.merge_specs``) and the
+end-of-episode metrics (``ldpd.envs.metrics.episode_metrics``) are the highway backend's own
+definitions, evaluated here on the batch's arrays. ``BatchedEnvBase`` is what this env and
+``ldpd.sim.workers.WorkerBatchedEnv`` share: the config, sizes and specs, the seeds, the reset
+request, and the per-env interface (``scenes``, ``counts``, ``episode_end``, ...).
 """
 
 from __future__ import annotations
 
-from types import SimpleNamespace
+from collections.abc import Sequence
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.data import Binary, Categorical, Composite, Unbounded
-from torchrl.envs import EnvBase
 
 from ldpd.envs import config as C
-from ldpd.envs.merge import N_ACTIONS, OBS_FEATURES, STATE_FEATURES, MergeEnv
+from ldpd.envs.merge import STATE_FEATURES
 from ldpd.envs.metrics import (ABSENT, ELSEWHERE, ON_CONFLICT_LANE, ON_MERGE_LANE,
-                               merge_pet_batch)
+                               average_speed, episode_metrics, merge_pet_batch)
+from ldpd.envs.reward import agent_rewards
 from ldpd.envs.road import road_spec
 from ldpd.envs.scene import CAV, HV, Scene
+from ldpd.envs.spawn import draw_episode
+from ldpd.envs.torchrl_env import MergeEnvBase
+from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISODE_KEYS,
+                        EPISODE_SEED, OBSERVATION, REWARD, STATE, TERMINATED, TRUNCATED)
 
 from . import physics as P
 from . import xp as X
 
-EPISODE_KEYS = ("reward", "success", "collision", "avg_speed", "avg_pet", "n_cav", "steps")
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(N_ACTIONS)
 ARRAY_BACKENDS = ("auto", "numpy", "torch")
 
 
@@ -66,62 +73,112 @@ def episode_seed(seed: int, env_index, counter) -> np.ndarray:
 
 
 def spawn(cfg: dict, spec, seed: int) -> dict:
-    """One episode's vehicles as ``MergeEnv.reset(seed=seed)`` creates them (same draws)."""
-    rng = np.random.default_rng(seed)
-    lo, hi = C.cav_range(cfg)
-    n_cav = int(rng.integers(lo, hi + 1))
-    lo, hi = C.hv_range(cfg)
-    n_hv = int(rng.integers(lo, hi + 1))
-    slots = MergeEnv._allocate_slots(SimpleNamespace(cfg=cfg, spec_road=spec), n_cav, n_hv, rng)
-    n = len(slots)
-    # MergeEnv draws uniform(-noise, noise) then uniform(*initial_speed) per vehicle; a
-    # Generator's uniform(a, b) is a + (b - a) * random(), so one random(2n) call gives the
-    # same numbers.
-    u = rng.random(2 * n)
-    noise = cfg["spawn_noise"]
-    lo, hi = cfg["initial_speed"]
-    x0 = np.empty(n)
-    y = np.empty(n)
-    sx = np.empty(n)
-    kind = np.empty(n, dtype=np.int8)
-    for i, (k, lane_id, px) in enumerate(slots):
+    """One episode's vehicles as ``MergeEnv.reset(seed=seed)`` creates them (the same draws,
+    ``ldpd.envs.spawn.draw_episode``), as arrays: ``n_cav``, ``n_hv``, ``x``, ``y``, ``speed``,
+    ``kind`` [n] in spawn order."""
+    ep = draw_episode(np.random.default_rng(seed), cfg, spec)
+    n = ep["kind"].size
+    x0, y = np.empty(n), np.empty(n)
+    for i, lane_id in enumerate(ep["lane"]):
         lane = spec.lane(lane_id)
         if lane.kind != "straight":
             raise ValueError(f"spawn lane {lane_id!r} is not straight")
-        x0[i], y[i], sx[i], kind[i] = lane.x0, lane.y + 0.0, px, k
-    s = sx + (-noise + (noise - -noise) * u[0::2])
-    speed = lo + (hi - lo) * u[1::2]
+        x0[i], y[i] = lane.x0, lane.y + 0.0
     # StraightLane.position(s, 0) = start + s * (1, 0) + 0 * (-0, 1)
-    x = x0 + s
-    return {"n_cav": n_cav, "n_hv": n_hv, "x": x, "y": y, "speed": speed, "kind": kind}
+    return {"n_cav": ep["n_cav"], "n_hv": ep["n_hv"], "x": x0 + ep["s"], "y": y,
+            "speed": ep["speed"], "kind": ep["kind"]}
 
 
-class BatchedMergeEnv(EnvBase):
-    batch_locked = True
+def check_num_envs(num_envs) -> None:
+    if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
+        raise C.ConfigError(f"num_envs={num_envs!r}: expected a positive integer")
+
+
+def new_seed(seed: int | None) -> int:
+    """The env seed: ``seed``, or a fresh one from the OS's entropy when None."""
+    return int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
+
+
+class BatchedEnvBase(MergeEnvBase):
+    """What the batched backend's two envs share (``BatchedMergeEnv`` steps its ``B`` episodes
+    in this process, ``WorkerBatchedEnv`` in worker processes): batch ``[B]``, the validated
+    config and the sizes and timings derived from it, the specs, the env seed, the reset
+    request, and the per-env interface of :class:`~ldpd.envs.torchrl_env.MergeEnvBase`:
+
+    * ``scenes(envs=None) -> list[Scene]`` (None: all ``B``, in batch order); ``scene(b)``;
+    * ``episode_end(b, episode_td=None) -> dict``: env b's end-of-episode metrics, with
+      ``MergeEnv``'s names and types, from the env's arrays (call it on the step where env b
+      is done, before its reset);
+    * ``counts(envs=None) -> (n_cav, n_hv)`` int64 arrays;
+    * ``episode_pets(b)`` / ``episode_pet(b)``: PET values / their mean so far;
+    * ``sim_state(b)``: env b's physics state; ``num_envs`` (B), ``scenario``, ``density``,
+      ``spec_road``.
+    """
+
+    def __init__(self, config: dict | None, num_envs: int, device: str | torch.device,
+                 seed: int | None, pet: bool):
+        check_num_envs(num_envs)
+        super().__init__(device=torch.device(device), batch_size=torch.Size([num_envs]))
+        cfg = C.validate_config(config)
+        self._configure(cfg, road_spec(cfg))
+        self.B = num_envs
+        self.n_per = self.n_state
+        self.pet = bool(pet)
+        self.frames = cfg["simulation_frequency"] // cfg["policy_frequency"]
+        self.dt = 1.0 / cfg["simulation_frequency"]
+        self.horizon = int(round(cfg["duration"] * cfg["policy_frequency"]))
+        self._seed = new_seed(seed)
+
+    def _reset_request(self, tensordict: TensorDictBase | None):
+        """(envs to reset, their episode seeds or None) from a reset tensordict: the
+        ``"_reset"`` mask (all envs without one) and optional ``"episode_seed"``."""
+        B = self.B
+        mask = np.ones(B, dtype=bool)
+        seeds = None
+        if tensordict is not None:
+            if "_reset" in tensordict.keys():
+                mask = tensordict.get("_reset").reshape(B).cpu().numpy().astype(bool)
+            if EPISODE_SEED in tensordict.keys():
+                seeds = tensordict.get(EPISODE_SEED).reshape(B).cpu().numpy().astype(np.int64)
+        envs = np.flatnonzero(mask)
+        return envs, None if seeds is None else seeds[envs]
+
+    def episode_pets(self, b: int) -> list[float]:
+        raise NotImplementedError
+
+    def episode_pet(self, b: int) -> float:
+        """avg PET (s) of env b's episode so far (NaN when none or ``pet=False``)."""
+        vals = self.episode_pets(b)
+        return float(np.mean(vals)) if vals else float("nan")
+
+    def sim_state(self, b: int = 0) -> P.SimState:
+        """Env ``b``'s physics state (numpy, present rows only), as SimState.from_env gives."""
+        return P.SimState.from_scene(self.scene(b), remove_exited=bool(self.cfg["remove_exited"]))
+
+
+class BatchedMergeEnv(BatchedEnvBase):
+    """``B`` episodes stepped in this process as the blocks of one ``SimState`` (module
+    docstring); the per-env interface of :class:`BatchedEnvBase` reads its arrays."""
 
     def __init__(self, config: dict | None = None, num_envs: int = 1,
                  device: str | torch.device = "cpu", seed: int | None = None,
                  array_backend: str = "auto", pet: bool = True, dtype=None,
                  env_offset: int = 0):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise C.ConfigError(f"num_envs={num_envs!r}: expected a positive integer")
         if array_backend not in ARRAY_BACKENDS:
             raise C.ConfigError(f"array_backend={array_backend!r}: allowed values are "
                                 f"{', '.join(ARRAY_BACKENDS)}")
-        device = torch.device(device)
-        super().__init__(device=device, batch_size=torch.Size([num_envs]))
-        self._setup(config, num_envs, pet)
+        super().__init__(config, num_envs, device, seed, pet)
         cfg, spec, B, A, N = self.cfg, self.spec_road, self.B, self.n_agents, self.n_per
         # Index of this env's first episode slot in the seed scheme: a worker of
         # ldpd.sim.workers stepping envs [offset, offset + B) plays their episodes.
         self.env_offset = int(env_offset)
         if array_backend == "auto":
-            array_backend = "numpy" if device.type == "cpu" else "torch"
+            array_backend = "numpy" if self.device.type == "cpu" else "torch"
         self.array_backend = array_backend
         lt = P.lane_table(spec)
         self._ts = np.asarray(cfg["target_speeds"], dtype=float)
         st = self._empty_state(lt)
-        self.st = st if array_backend == "numpy" else st.to(device, dtype)
+        self.st = st if array_backend == "numpy" else st.to(self.device, dtype)
         self.xp = self.st.xp
         xp = self.xp
         s = cfg["obs_scale"]
@@ -147,51 +204,8 @@ class BatchedMergeEnv(EnvBase):
         if self.pet:
             self.x_hist = xp.full((B, T, N), np.nan)
             self.code_hist = xp.full((B, T, N), ABSENT, dtype=np.int8)
-        self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
-        self._make_specs()
         self._last = None  # the last (observation, mask, state): see _outputs
         self._reset_envs(np.arange(B), None)
-
-    def _setup(self, config, num_envs: int, pet: bool) -> None:
-        """The validated config and the sizes and timings derived from it."""
-        self.cfg = cfg = C.validate_config(config)
-        self.spec_road = road_spec(cfg)
-        self.B = num_envs
-        self.n_agents = C.max_agents(cfg)
-        self.n_per = self.n_state = C.max_vehicles(cfg)
-        self.k_obs = int(cfg["obs_vehicles"])
-        self.pet = bool(pet)
-        self.frames = cfg["simulation_frequency"] // cfg["policy_frequency"]
-        self.dt = 1.0 / cfg["simulation_frequency"]
-        self.horizon = int(round(cfg["duration"] * cfg["policy_frequency"]))
-        self.scenario, self.density = cfg["scenario"], cfg["density"]
-
-    # ------------------------------------------------------------------ specs
-    def _make_specs(self):
-        B, A, d = self.B, self.n_agents, self.device
-        K, F = self.k_obs, len(OBS_FEATURES)
-        self.observation_spec = Composite(
-            agents=Composite(
-                observation=Unbounded(shape=(B, A, K, F), dtype=torch.float32, device=d),
-                action_mask=Binary(n=N_ACTIONS, shape=(B, A, N_ACTIONS), dtype=torch.bool,
-                                   device=d),
-                alive=Categorical(n=2, shape=(B, A), dtype=torch.bool, device=d),
-                shape=(B, A), device=d),
-            state=Unbounded(shape=(B, self.n_state, len(STATE_FEATURES)), dtype=torch.float32,
-                            device=d),
-            episode=Composite({k: Unbounded(shape=(B, 1), dtype=torch.float32, device=d)
-                               for k in EPISODE_KEYS}, shape=(B,), device=d),
-            shape=(B,), device=d)
-        self.action_spec = Composite(
-            agents=Composite(action=Categorical(n=N_ACTIONS, shape=(B, A), dtype=torch.int64,
-                                                device=d), shape=(B, A), device=d),
-            shape=(B,), device=d)
-        self.reward_spec = Composite(
-            agents=Composite(reward=Unbounded(shape=(B, A, 1), dtype=torch.float32, device=d),
-                             shape=(B, A), device=d), shape=(B,), device=d)
-        self.done_spec = Composite(
-            {k: Categorical(n=2, shape=(B, 1), dtype=torch.bool, device=d)
-             for k in ("done", "terminated", "truncated")}, shape=(B,), device=d)
 
     def _empty_state(self, lt) -> P.SimState:
         B, N, A = self.B, self.n_per, self.n_agents
@@ -216,7 +230,7 @@ class BatchedMergeEnv(EnvBase):
 
     # ------------------------------------------------------------------ seeding and spawning
     def _set_seed(self, seed: int | None):
-        self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
+        self._seed = new_seed(seed)
         self.counter[:] = 0
 
     def _reset_envs(self, envs: np.ndarray, seeds: np.ndarray | None) -> None:
@@ -375,30 +389,15 @@ class BatchedMergeEnv(EnvBase):
         return out.reshape(B, S, -1)
 
     def rewards(self, acting):
-        """[B, A] float64, paper eq. 2 (merge.reward_terms), headway as MergeEnv._headway."""
-        xp, st, lt, cfg = self.xp, self.st, self.st.lanes, self.cfg
-        A = self.n_agents
+        """[B, A] float64, paper eq. 2 (``ldpd.envs.reward``, MergeEnv's definition) on the
+        blocks, 0 where not ``acting``."""
+        st, A = self.st, self.n_agents
         x, lane = self._blocks(st.x), self._blocks(st.lane)
-        pres = self._blocks(st.present)
-        ex, el = x[:, :A], lane[:, :A]
-        ahead = pres[:, None, :] & (lane[:, None, :] == el[:, :, None]) & (x[:, None, :] > ex[:, :, None])
-        gap = xp.where(ahead, x[:, None, :] - ex[:, :, None], np.inf)
-        hd = xp.minimum(xp.amin(gap, axis=2), float(cfg["headway_default"]))
-        v = self._blocks(st.speed)[:, :A]
-        crashed = self._blocks(st.crashed)[:, :A]
-        lo, hi = cfg["speed_reward_range"]
-        L = self.spec_road.merge_end - self.spec_road.merge_start
-        r_c = xp.where(crashed, -1.0, 0.0)
-        r_s = xp.clip((v - lo) / (hi - lo), 0.0, 1.0)
-        vpos = v > 0
-        r_h = xp.where(vpos, xp.minimum(0.0, xp.log(hd / (cfg["headway_time"]
-                                                          * xp.where(vpos, v, 1.0)))), 0.0)
-        on_merge = el == lt.h.merge_lane
-        r_m = xp.where(on_merge, -xp.exp(-((ex - self.spec_road.merge_end) ** 2) / (10.0 * L)),
-                       0.0)
-        total = (cfg["collision_weight"] * r_c + cfg["speed_weight"] * r_s
-                 + cfg["headway_weight"] * r_h + cfg["merge_weight"] * r_m)
-        return xp.where(acting, total, 0.0)
+        return agent_rewards(
+            self.xp, self.cfg, self.spec_road, ego_x=x[:, :A], ego_lane=lane[:, :A],
+            ego_speed=self._blocks(st.speed)[:, :A], ego_crashed=self._blocks(st.crashed)[:, :A],
+            merge_lane=st.lanes.h.merge_lane, x=x, lane=lane, present=self._blocks(st.present),
+            acting=acting)
 
     # ------------------------------------------------------------------ stepping
     def step_arrays(self, actions):
@@ -454,25 +453,29 @@ class BatchedMergeEnv(EnvBase):
         return out
 
     def _episode_metrics(self, done):
+        """The ``("episode", k)`` entries of a step: dict of [B] arrays of ``EPISODE_KEYS``,
+        the envs' :meth:`_end_metrics` where ``done``, 0 elsewhere."""
         xp = self.xp
         B = self.B
-        ep = {k: xp.zeros(B) for k in EPISODE_KEYS}
         if not done.any():
-            return ep
-        ep["reward"] = xp.where(done, self.ep_reward, 0.0)
-        ep["collision"] = xp.where(done & self.collision, 1.0, 0.0)
-        ep["success"] = xp.where(done & ~self.collision, 1.0, 0.0)
-        avg = self.speed_sum / xp.maximum(self.speed_n, 1)
-        avg = xp.where(self.speed_n > 0, avg, np.nan)
-        ep["avg_speed"] = xp.where(done, avg, 0.0)
-        ep["n_cav"] = xp.where(done, self.n_cav * 1.0, 0.0)
-        ep["steps"] = xp.where(done, self.steps * 1.0, 0.0)
-        pet = np.zeros(B)
+            return {k: xp.zeros(B) for k in EPISODE_KEYS}
         d = X.to_numpy(xp.flatnonzero(done))
-        for b, vals in zip(d, self._pets(d)):
-            pet[b] = np.mean(vals) if vals else np.nan
-        ep["avg_pet"] = xp.asarray(pet)
-        return ep
+        ends = self._end_metrics(d)
+        ep = {k: np.zeros(B) for k in EPISODE_KEYS}
+        for k, v in ep.items():
+            v[d] = [float(m[k]) for m in ends]
+        return {k: xp.asarray(v) for k, v in ep.items()}
+
+    def _end_metrics(self, envs: np.ndarray) -> list[dict]:
+        """``episode_metrics`` of envs' episodes (so far), PET of all of them in one pass."""
+        e = self.xp.asarray(envs)
+        got = [X.to_numpy(a[e]).tolist() for a in (  # python scalars, all envs at once
+            self.ep_reward, self.collision, self.speed_sum, self.speed_n, self.n_cav, self.n_hv,
+            self.steps, self.exited)]
+        return [episode_metrics(reward=rew, collision=col, avg_speed=average_speed(ssum, sn),
+                                pet=pet, n_cav=nc, n_hv=nh, steps=steps, all_exited=all(ex[:nc]))
+                for (rew, col, ssum, sn, nc, nh, steps, ex), pet
+                in zip(zip(*got), self._pets(envs))]
 
     def _pets(self, envs: np.ndarray) -> list[list[float]]:
         """PET values of envs' episodes so far, all envs in one vectorised pass."""
@@ -487,13 +490,8 @@ class BatchedMergeEnv(EnvBase):
                               (self.spec_road.merge_start, self.spec_road.merge_end), nf)
         return [vals if n >= 2 else [] for vals, n in zip(out, nf)]
 
-    def episode_pet(self, b: int) -> float:
-        """avg PET (s) of env b's episode so far (NaN when none or ``pet=False``)."""
-        vals = self.episode_pets(b)
-        return float(np.mean(vals)) if vals else float("nan")
-
     def episode_pets(self, b: int) -> list[float]:
-        return self._pets(np.array([int(b)]))[0]
+        return self._pets(self.env_indices([b]))[0]
 
     # ------------------------------------------------------------------ TorchRL
     def _tt(self, a, dtype=None):
@@ -522,35 +520,21 @@ class BatchedMergeEnv(EnvBase):
     def _obs_td(self, reward=None, episode=None, envs=None) -> TensorDict:
         B, A = self.B, self.n_agents
         obs, mask, state = self._outputs(envs)
-        agents = {"observation": self._tt(obs, torch.float32),
-                  "action_mask": self._tt(mask, torch.bool),
-                  "alive": self._tt(X.copy(self.alive), torch.bool)}  # no shared memory
+        agents = {OBSERVATION[1]: self._tt(obs, torch.float32),
+                  ACTION_MASK[1]: self._tt(mask, torch.bool),
+                  ALIVE[1]: self._tt(X.copy(self.alive), torch.bool)}  # no shared memory
         if reward is not None:
-            agents["reward"] = self._tt(reward, torch.float32).unsqueeze(-1)
+            agents[REWARD[1]] = self._tt(reward, torch.float32).unsqueeze(-1)
         if episode is None:
             ep = {k: torch.zeros(B, 1, dtype=torch.float32, device=self.device)
                   for k in EPISODE_KEYS}
         else:
             ep = {k: self._tt(v, torch.float32).reshape(B, 1) for k, v in episode.items()}
         return TensorDict(
-            {"agents": TensorDict(agents, batch_size=[B, A], device=self.device),
-             "state": self._tt(state, torch.float32),
-             "episode": TensorDict(ep, batch_size=[B], device=self.device)},
+            {AGENTS: TensorDict(agents, batch_size=[B, A], device=self.device),
+             STATE: self._tt(state, torch.float32),
+             EPISODE: TensorDict(ep, batch_size=[B], device=self.device)},
             batch_size=[B], device=self.device)
-
-    def _reset_request(self, tensordict: TensorDictBase | None):
-        """(envs to reset, their episode seeds or None) from a reset tensordict: the
-        ``"_reset"`` mask (all envs without one) and optional ``"episode_seed"``."""
-        B = self.B
-        mask = np.ones(B, dtype=bool)
-        seeds = None
-        if tensordict is not None:
-            if "_reset" in tensordict.keys():
-                mask = tensordict.get("_reset").reshape(B).cpu().numpy().astype(bool)
-            if "episode_seed" in tensordict.keys():
-                seeds = tensordict.get("episode_seed").reshape(B).cpu().numpy().astype(np.int64)
-        envs = np.flatnonzero(mask)
-        return envs, None if seeds is None else seeds[envs]
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
         B = self.B
@@ -560,25 +544,28 @@ class BatchedMergeEnv(EnvBase):
         self._last = last  # the other envs' outputs are still current: recompute envs only
         td = self._obs_td(envs=None if len(envs) == B else envs)
         z = torch.zeros(B, 1, dtype=torch.bool, device=self.device)
-        for key in ("done", "terminated", "truncated"):
+        for key in (DONE, TERMINATED, TRUNCATED):
             td.set(key, z.clone())
         return td
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        act = tensordict.get(("agents", "action"))
+        act = tensordict.get(ACTION)
         act = act.detach().cpu().numpy().astype(np.int64) if self.xp is np else act.to(
             self.st.x.device, torch.int64)
         out = self.step_arrays(act)
         td = self._obs_td(reward=out["rewards"], episode=out["episode"])
-        td.set("terminated", self._tt(out["terminated"], torch.bool).reshape(self.B, 1))
-        td.set("truncated", self._tt(out["truncated"], torch.bool).reshape(self.B, 1))
-        td.set("done", self._tt(out["done"], torch.bool).reshape(self.B, 1))
+        for key in (TERMINATED, TRUNCATED, DONE):
+            td.set(key, self._tt(out[key], torch.bool).reshape(self.B, 1))
         return td
 
-    # ------------------------------------------------------------------ Scene of one env
-    def scene(self, b: int = 0) -> Scene:
-        """Env ``b``'s scene (rows: its vehicles on the road, in spawn order)."""
-        st = self.st.block(int(b)).numpy()
+    # ------------------------------------------------------------------ per-env interface
+    def scenes(self, envs: Sequence[int] | None = None) -> list[Scene]:
+        """The scenes of envs (None: all, in batch order); rows: each env's vehicles on the
+        road, in spawn order."""
+        return [self._scene(int(b)) for b in self.env_indices(envs)]
+
+    def _scene(self, b: int) -> Scene:
+        st = self.st.block(b).numpy()
         rows = np.flatnonzero(st.present)
         local = np.full(self.n_per, -1, dtype=np.int64)
         local[rows] = np.arange(rows.size)
@@ -598,13 +585,12 @@ class BatchedMergeEnv(EnvBase):
             target_speeds=self._ts.copy(), hv_params=dict(self.cfg["hv_params"]),
             impact=imp.reshape(-1, 2), dt=self.dt, frames=self.frames)
 
-    def scenes(self, envs) -> list[Scene]:
-        """``scene(b)`` for each b of envs (one message per worker under ``env.workers``)."""
-        return [self.scene(b) for b in envs]
+    def counts(self, envs: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        e = self.env_indices(envs)
+        return X.to_numpy(self.n_cav)[e].copy(), X.to_numpy(self.n_hv)[e].copy()
 
-    def sim_state(self, b: int = 0) -> P.SimState:
-        """Env ``b``'s physics state (numpy, present rows only), as SimState.from_env gives."""
-        return P.SimState.from_scene(self.scene(b), remove_exited=bool(self.cfg["remove_exited"]))
+    def _episode_end(self, b: int) -> dict:
+        return self._end_metrics(np.array([b]))[0]
 
     def load_state(self, b: int, state: P.SimState, n_cav: int | None = None) -> None:
         """Put a single (numpy) SimState, e.g. ``SimState.from_env(merge_env)``, into env b.

@@ -40,6 +40,10 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from ldpd.envs.config import HV_PARAMS as DEFAULT_HV_PARAMS
+from ldpd.envs.scene import HV
+from ldpd.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, N_ACTIONS, SLOWER
+
 from . import xp as X
 from .xp import ns
 
@@ -60,13 +64,6 @@ LANE_VEHICLE_LENGTH = 5.0  # AbstractLane.VEHICLE_LENGTH (on_lane, is_reachable_
 NOT_ZERO_EPS = 1e-2
 OBSTACLE_SIZE = 2.0  # RoadObject.LENGTH = WIDTH = 2
 NEIGHBOUR_MARGIN = 1.0  # Road.neighbour_vehicles: on_lane(..., margin=1)
-
-CAV, HV = 0, 1
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
-N_ACTIONS = 5
-
-# the HVs' IDM + MOBIL parameters: one table, the env's
-from ldpd.envs.config import HV_PARAMS as DEFAULT_HV_PARAMS  # noqa: E402
 
 
 def not_zero(x: np.ndarray, eps: float = NOT_ZERO_EPS) -> np.ndarray:
@@ -137,7 +134,7 @@ class LaneTable:
     def to(self, device="cpu", dtype=None) -> "LaneTable":
         """The same table as torch tensors on ``device`` (float ``dtype``, default float64),
         cached per (device, dtype)."""
-        import torch
+        import torch  # optional: only the torch array path needs it
 
         host = self.h
         dtype = dtype or torch.float64
@@ -318,16 +315,19 @@ def reachable(lt: LaneTable, lanes: np.ndarray, x, y) -> np.ndarray:
 
 @dataclass(frozen=True)
 class HVParams:
-    ACC_MAX: float = 6.0
-    COMFORT_ACC_MAX: float = 3.0
-    COMFORT_ACC_MIN: float = -5.0
-    DISTANCE_WANTED: float = 10.0
-    TIME_WANTED: float = 1.5
-    DELTA: float = 4.0
-    POLITENESS: float = 0.0
-    LANE_CHANGE_MIN_ACC_GAIN: float = 0.1
-    LANE_CHANGE_MAX_BRAKING_IMPOSED: float = 9.0
-    LANE_CHANGE_DELAY: float = 1.0
+    """The HVs' IDM + MOBIL parameters; defaults: the env's table (``ldpd.envs.config``)."""
+
+    ACC_MAX: float = float(DEFAULT_HV_PARAMS["ACC_MAX"])
+    COMFORT_ACC_MAX: float = float(DEFAULT_HV_PARAMS["COMFORT_ACC_MAX"])
+    COMFORT_ACC_MIN: float = float(DEFAULT_HV_PARAMS["COMFORT_ACC_MIN"])
+    DISTANCE_WANTED: float = float(DEFAULT_HV_PARAMS["DISTANCE_WANTED"])
+    TIME_WANTED: float = float(DEFAULT_HV_PARAMS["TIME_WANTED"])
+    DELTA: float = float(DEFAULT_HV_PARAMS["DELTA"])
+    POLITENESS: float = float(DEFAULT_HV_PARAMS["POLITENESS"])
+    LANE_CHANGE_MIN_ACC_GAIN: float = float(DEFAULT_HV_PARAMS["LANE_CHANGE_MIN_ACC_GAIN"])
+    LANE_CHANGE_MAX_BRAKING_IMPOSED: float = float(
+        DEFAULT_HV_PARAMS["LANE_CHANGE_MAX_BRAKING_IMPOSED"])
+    LANE_CHANGE_DELAY: float = float(DEFAULT_HV_PARAMS["LANE_CHANGE_DELAY"])
 
     @classmethod
     def from_dict(cls, d: dict | None) -> "HVParams":

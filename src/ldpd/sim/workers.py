@@ -1,10 +1,13 @@
 """The batched backend over several CPU cores: ``env.workers=W`` (``env.backend=batched``).
 
-``WorkerBatchedEnv`` is one TorchRL env of batch ``[B]`` with the keys, specs and methods of
-:class:`~ldpd.sim.batched.BatchedMergeEnv` (``scene(b)``, ``episode_pets(b)``, ``n_cav``, ...), but
-its ``B`` episodes are stepped by ``W`` forked worker processes, worker ``w`` owning envs
+``WorkerBatchedEnv`` is one TorchRL env of batch ``[B]`` with the keys, specs and per-env
+interface of :class:`~ldpd.sim.batched.BatchedMergeEnv` (both derive from
+:class:`~ldpd.sim.batched.BatchedEnvBase`: ``scenes(envs)``, ``counts(envs)``,
+``episode_end(b)``, ``episode_pets(b)``, ``sim_state(b)``, ``load_state(b, ...)``, ``n_cav``, ...),
+but its ``B`` episodes are stepped by ``W`` forked worker processes, worker ``w`` owning envs
 ``[o_w, o_w + n_w)`` as a ``BatchedMergeEnv(num_envs=n_w, env_offset=o_w)``. The seed scheme uses
-the global env index, so the episodes are the same for every ``W`` (tested).
+the global env index, so the episodes are the same for every ``W`` (tested). The array-level
+API (``step_arrays``, ``observation``, ...) exists only inside the workers.
 
 Why not TorchRL's ``ParallelEnv`` of batched envs: its batch would be ``[W, B / W]`` instead of
 ``[B]``, and its per-step tensordict traffic made two workers slower than one process here (12k
@@ -13,9 +16,9 @@ one short message per worker, and the workers write observations, masks, state, 
 episode metrics into shared arrays: two independent processes at B=512 step 32k decisions/s
 together on this 2-core CPU, against 14k for one process at B=1024.
 
-Everything else (a scene for the teacher or the recorder, PET values, loading a state) is a
-call to the worker that owns the env. A worker's exception comes back as a ``RuntimeError``
-naming the worker and the call.
+Everything else (scenes for the teacher or the recorder, counts, end-of-episode metrics, PET
+values, loading a state) is a call to the workers that own the envs, one message per worker. A
+worker's exception comes back as a ``RuntimeError`` naming the worker and the call.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import signal
 import traceback
+from collections.abc import Sequence
 from types import SimpleNamespace
 
 import numpy as np
@@ -30,11 +34,18 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ldpd.envs import config as C
-from ldpd.envs.merge import N_ACTIONS, OBS_FEATURES, STATE_FEATURES
+from ldpd.envs.merge import OBS_FEATURES, STATE_FEATURES
+from ldpd.envs.scene import Scene
+from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISODE_KEYS,
+                        N_ACTIONS, OBSERVATION, REWARD, STATE, TERMINATED, TRUNCATED)
 
 from . import physics as P
 from . import xp as X
-from .batched import EPISODE_KEYS, BatchedMergeEnv
+from .batched import BatchedEnvBase, BatchedMergeEnv, check_num_envs, new_seed
+
+# BatchedMergeEnv's array-level API: it needs the simulation state, which the workers hold.
+_IN_WORKERS = frozenset({"st", "xp", "step_arrays", "observation", "action_masks",
+                         "global_state", "rewards"})
 
 _BUFFERS = {  # name -> (dtype, trailing shape from (A, K, F, S))
     "action": (np.int64, lambda A, K, F, S: (A,)),
@@ -127,35 +138,34 @@ def _worker(conn, config, n, offset, seed, pet, bufs):
             conn.send(("error", f"{type(e).__name__}: {e}\n{traceback.format_exc(limit=4)}"))
 
 
-class WorkerBatchedEnv(BatchedMergeEnv):
-    """``BatchedMergeEnv``'s interface with the episodes stepped in ``workers`` processes.
+class WorkerBatchedEnv(BatchedEnvBase):
+    """``BatchedMergeEnv``'s TorchRL and per-env interface (:class:`BatchedEnvBase`) with the
+    episodes stepped in ``workers`` processes; the simulation state lives in the workers.
 
-    It subclasses ``BatchedMergeEnv`` for its specs and its interface (the teacher, the
-    recorder and the evaluation treat both alike); the simulation state lives in the workers.
+    Per-env interface (what the teacher and the recorder use), one message per worker that
+    owns some of the envs asked for: ``scenes(envs=None) -> list[Scene]`` (None: all, in batch
+    order), ``scene(b)``, ``counts(envs=None) -> (n_cav, n_hv)``, ``episode_end(b,
+    episode_td=None) -> dict`` (MergeEnv's ``info["episode"]`` names and types),
+    ``episode_pets(b)``, ``sim_state(b)``, ``load_state(b, state, n_cav=None)``. The per-env
+    arrays ``n_cav``, ``n_hv``, ``steps``, ``exited``, ``last_seed``, ``counter`` are fetched
+    from the workers on each access; ``alive`` is the last step's.
     """
 
     def __init__(self, config: dict | None = None, num_envs: int = 2, workers: int = 2,
                  seed: int | None = None, device: str | torch.device = "cpu", pet: bool = True):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1:
-            raise C.ConfigError(f"num_envs={num_envs!r}: expected a positive integer")
+        check_num_envs(num_envs)
         if isinstance(workers, bool) or not isinstance(workers, int) or not 1 <= workers <= num_envs:
             raise C.ConfigError(f"workers={workers!r}: expected an integer in 1..num_envs "
                                 f"({num_envs})")
-        device = torch.device(device)
-        if device.type != "cpu":
+        if torch.device(device).type != "cpu":
             raise C.ConfigError(f"workers={workers} runs on the CPU; device={str(device)!r} "
                                 "takes one process (workers=1)")
-        # EnvBase's __init__ (BatchedMergeEnv's builds a state in this process: not wanted)
-        super(BatchedMergeEnv, self).__init__(device=device, batch_size=torch.Size([num_envs]))
-        self._setup(config, num_envs, pet)
+        super().__init__(config, num_envs, device, seed, pet)
         cfg, B, A, S, K = self.cfg, self.B, self.n_agents, self.n_state, self.k_obs
-        self.array_backend, self.xp, self.env_offset = "numpy", np, 0
         self.n_workers = W = workers
         sizes = [len(a) for a in np.array_split(np.arange(B), W)]
         self.offsets = np.cumsum([0] + sizes)
         self._owner = np.repeat(np.arange(W), sizes)
-        self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
-        self._make_specs()
         ctx = mp.get_context("fork")
         F = len(OBS_FEATURES)
         self._bufs = {k: _shared(ctx, dt, (B, *shape(A, K, F, S)))
@@ -170,6 +180,14 @@ class WorkerBatchedEnv(BatchedMergeEnv):
             self._conns.append(parent)
             self._procs.append(p)
         self._gather(range(W), "start")
+
+    def __getattr__(self, name):
+        if name in _IN_WORKERS:
+            raise AttributeError(
+                f"WorkerBatchedEnv has no {name!r}: the simulation state lives in the workers; "
+                "use the TorchRL interface (reset/step) or the per-env interface (scenes, "
+                "counts, episode_end, sim_state)")
+        return super().__getattr__(name)
 
     # ------------------------------------------------------------------ messaging
     def _gather(self, workers, what: str) -> list:
@@ -198,33 +216,40 @@ class WorkerBatchedEnv(BatchedMergeEnv):
         return self._gather(workers, what or cmd)
 
     def _call(self, b: int, name: str, *args):
-        b = int(b)
-        if not 0 <= b < self.B:
-            raise IndexError(f"env index {b} out of range 0..{self.B - 1}")
+        """``name(local b, *args)`` on the worker that owns env b."""
+        b = int(self.env_indices([b])[0])
         w = int(self._owner[b])
         local = b - int(self.offsets[w])
         return self._send([w], "call", (name, (local, *args)), what=f"{name}({b})")[0]
 
+    def _by_worker(self, envs, name: str):
+        """``name(local envs)`` on every worker that owns some of envs, one message each.
+        Returns (envs as an array, each env's worker, {worker: its result})."""
+        envs = self.env_indices(envs)
+        owner = self._owner[envs]
+        workers = sorted(set(owner.tolist()))
+        res = self._send(workers, "call", lambda w: (
+            name, ((envs[owner == w] - int(self.offsets[w])).tolist(),)), what=name)
+        return envs, owner, dict(zip(workers, res))
+
     def _cat(self, attr: str) -> np.ndarray:
         return np.concatenate(self._send(range(self.n_workers), "get", attr))
 
-    # ------------------------------------------------------------------ per-env access
-    def scene(self, b: int = 0):
-        return self._call(b, "scene")
+    # ------------------------------------------------------------------ per-env interface
+    def scenes(self, envs: Sequence[int] | None = None) -> list[Scene]:
+        envs, owner, res = self._by_worker(envs, "scenes")
+        it = {w: iter(r) for w, r in res.items()}
+        return [next(it[w]) for w in owner.tolist()]
 
-    def scenes(self, envs) -> list:
-        envs = np.asarray([int(b) for b in envs], dtype=np.int64)
-        if envs.size and (envs.min() < 0 or envs.max() >= self.B):
-            raise IndexError(f"env indices {envs.tolist()} out of range 0..{self.B - 1}")
-        workers = sorted(set(self._owner[envs].tolist()))
-        local = {w: (envs[self._owner[envs] == w] - int(self.offsets[w])).tolist()
-                 for w in workers}
-        got = dict(zip(workers, self._send(workers, "call", lambda w: ("scenes", (local[w],)),
-                                           what="scenes")))
-        it = {w: iter(v) for w, v in got.items()}
-        return [next(it[int(self._owner[b])]) for b in envs]
+    def counts(self, envs: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
+        envs, owner, res = self._by_worker(envs, "counts")
+        n_cav, n_hv = np.zeros(envs.size, dtype=np.int64), np.zeros(envs.size, dtype=np.int64)
+        for w, (c, h) in res.items():
+            n_cav[owner == w], n_hv[owner == w] = c, h
+        return n_cav, n_hv
 
-    # sim_state: BatchedMergeEnv's (from scene(b)), here in the parent.
+    def _episode_end(self, b: int) -> dict:
+        return self._call(b, "episode_end")
 
     def load_state(self, b: int, state, n_cav: int | None = None) -> None:
         # Its arrays only: a SimState holds its array module, which does not pickle.
@@ -233,9 +258,6 @@ class WorkerBatchedEnv(BatchedMergeEnv):
 
     def episode_pets(self, b: int) -> list[float]:
         return self._call(b, "episode_pets")
-
-    def episode_pet(self, b: int) -> float:
-        return self._call(b, "episode_pet")
 
     n_cav = property(lambda self: self._cat("n_cav"))
     n_hv = property(lambda self: self._cat("n_hv"))
@@ -248,15 +270,9 @@ class WorkerBatchedEnv(BatchedMergeEnv):
     def alive(self):
         return self._bufs["alive"].copy()
 
-    def _no_arrays(self, *a, **k):
-        raise NotImplementedError("the simulation state lives in the workers: use the TorchRL "
-                                  "interface (reset/step) or scene(b) / sim_state(b)")
-
-    step_arrays = observation = action_masks = global_state = rewards = _no_arrays
-
     # ------------------------------------------------------------------ TorchRL
     def _set_seed(self, seed: int | None):
-        self._seed = int(np.random.SeedSequence().entropy % (2**31)) if seed is None else int(seed)
+        self._seed = new_seed(seed)
         self._send(range(self.n_workers), "seed", self._seed)
 
     def _td(self, stepped: bool) -> TensorDict:
@@ -266,18 +282,18 @@ class WorkerBatchedEnv(BatchedMergeEnv):
         def t(name):
             return torch.from_numpy(b[name].copy())
 
-        agents = {"observation": t("observation"), "action_mask": t("action_mask"),
-                  "alive": t("alive")}
+        agents = {OBSERVATION[1]: t("observation"), ACTION_MASK[1]: t("action_mask"),
+                  ALIVE[1]: t("alive")}
         if stepped:
-            agents["reward"] = t("reward").unsqueeze(-1)
+            agents[REWARD[1]] = t("reward").unsqueeze(-1)
         ep = t("episode").to(torch.float32)
         td = TensorDict(
-            {"agents": TensorDict(agents, batch_size=[B, A], device=d),
-             "state": t("state"),
-             "episode": TensorDict({k: ep[:, i:i + 1].clone() for i, k in enumerate(EPISODE_KEYS)},
-                                   batch_size=[B], device=d)},
+            {AGENTS: TensorDict(agents, batch_size=[B, A], device=d),
+             STATE: t("state"),
+             EPISODE: TensorDict({k: ep[:, i:i + 1].clone() for i, k in enumerate(EPISODE_KEYS)},
+                                 batch_size=[B], device=d)},
             batch_size=[B], device=d)
-        for k in ("done", "terminated", "truncated"):
+        for k in (DONE, TERMINATED, TRUNCATED):
             td.set(k, t(k).reshape(B, 1) if stepped else torch.zeros(B, 1, dtype=torch.bool))
         return td
 
@@ -293,7 +309,7 @@ class WorkerBatchedEnv(BatchedMergeEnv):
         return self._td(stepped=False)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        act = tensordict.get(("agents", "action"))
+        act = tensordict.get(ACTION)
         self._bufs["action"][:] = act.detach().cpu().numpy().astype(np.int64).reshape(
             self.B, self.n_agents)
         self._send(range(self.n_workers), "step")

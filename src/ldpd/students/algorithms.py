@@ -4,15 +4,31 @@ Every algorithm builds its loss (a TorchRL loss module with the keys of the env'
 and ``("agents", "alive")`` as the loss mask) and its optimisers; ``Algorithm.update`` is the
 one update all share (CleanRL / TorchRL sota style: advantage once per batch, then epochs of
 minibatches). The teacher's KL term plugs in through ``ldpd.students.distill.kl_to_teacher``.
+
+Each algorithm's config schema is in ``ldpd.students.config`` (``ALGORITHMS``: name -> (schema, the
+class here)); ``make_algorithm(cfg.algo, actor, critic)`` builds the one a run names.
+
+Diagnostics under CleanRL's names are CleanRL's quantities: ``approx_kl`` and ``clipfrac`` are
+measured in the minibatch loop, before each optimiser step, against the collection-time
+log-probabilities (so the first minibatch of a batch sees ratio 1), and averaged over the
+minibatches; ``explained_variance`` compares the values GAE computed before the update with
+the value targets. All over alive slots only.
 """
 
 from __future__ import annotations
 
 import torch
+from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
 from torch import nn
+from torchrl.objectives import A2CLoss
+from torchrl.objectives.multiagent import MAPPOLoss
+from torchrl.objectives.value import MultiAgentGAE
+
+from .config import ALGORITHMS, algo_config, algo_schema
 
 from .distill import kl_to_teacher
+from .kfac import KFACOptimizer
 from .networks import ACTOR_KEYS
 
 LOSS_KEYS = dict(
@@ -41,14 +57,24 @@ def prepare_batch(batch: TensorDictBase, reward_scale: float) -> TensorDictBase:
     return batch
 
 
+def explained_variance(value: torch.Tensor, target: torch.Tensor,
+                       alive: torch.Tensor) -> float | None:
+    """CleanRL's ``1 - Var(target - value) / Var(target)`` over alive slots (value: the
+    critic's at collection time, as GAE computed it; target: the value targets); NaN when the
+    targets do not vary, None without alive slots."""
+    v, y = value.squeeze(-1)[alive], target.squeeze(-1)[alive]
+    if v.numel() == 0:
+        return None
+    var_y = y.var(unbiased=False)
+    return float("nan") if var_y == 0 else float(1 - (y - v).var(unbiased=False) / var_y)
+
+
 class Algorithm:
     """Owns the loss and the optimisers; ``update`` is shared by every algorithm."""
 
     name = "base"
 
     def __init__(self, cfg, actor: nn.Module, critic: nn.Module):
-        from torchrl.objectives.value import MultiAgentGAE
-
         self.cfg = cfg
         self.actor, self.critic = actor, critic
         self.loss_module = self.make_loss()
@@ -88,7 +114,7 @@ class Algorithm:
                minibatches: int | None = None) -> dict[str, float]:
         batch = prepare_batch(batch, self.cfg.reward_scale)
         with torch.no_grad():
-            self.gae(batch)
+            self.gae(batch)  # writes the critic's values at collection time, before any step
             if self.cfg.normalize_advantage:  # over alive slots only: padding must not shift it
                 adv = batch.get(LOSS_KEYS["advantage"])
                 alive = batch.get(ALIVE).unsqueeze(-1)
@@ -97,12 +123,13 @@ class Algorithm:
                     adv = torch.where(alive, (adv - vals.mean()) / (vals.std() + 1e-8), 0.0)
                     batch.set(LOSS_KEYS["advantage"], adv)
         flat = batch.reshape(-1)
-        old_logp = flat.get(ACTOR_KEYS["log_prob"])
         logs: dict[str, list[float]] = {}
         for _ in range(epochs or self.cfg.epochs):
             perm = torch.randperm(flat.shape[0])
             for idx in perm.chunk(minibatches or self.cfg.minibatches):
                 mb = flat[idx]
+                for k, v in self.policy_diagnostics(mb).items():  # before this step
+                    logs.setdefault(k, []).append(v)
                 out = self.loss_module(mb)
                 loss = out["loss_objective"] + out["loss_critic"]
                 if "loss_entropy" in out.keys():
@@ -117,28 +144,29 @@ class Algorithm:
                 if kl is not None:
                     logs.setdefault("loss_kl_teacher", []).append(float(kl.detach()))
         logs_out = {k: sum(v) / len(v) for k, v in logs.items()}
-        logs_out.update(self.diagnostics(flat, old_logp))
+        ev = explained_variance(flat.get(ACTOR_KEYS["value"]), flat.get(LOSS_KEYS["value_target"]),
+                                flat.get(ALIVE))
+        if ev is not None:
+            logs_out["explained_variance"] = ev
         return logs_out
 
     @torch.no_grad()
-    def diagnostics(self, flat: TensorDictBase, old_logp: torch.Tensor) -> dict[str, float]:
-        """CleanRL's names, over alive slots only: approx_kl, clipfrac, explained_variance."""
-        alive = flat.get(ALIVE)
+    def policy_diagnostics(self, mb: TensorDictBase) -> dict[str, float]:
+        """CleanRL's approx_kl (the k3 estimator, ``(ratio - 1) - log ratio``) and, where the
+        algorithm clips, clipfrac (``|ratio - 1| > clip_epsilon``), for one minibatch before its
+        optimiser step: ``ratio`` is the current policy's probability of the stored action over
+        the collection-time one. Alive slots only; {} if the minibatch has none."""
+        alive = mb.get(ALIVE)
         if not alive.any():
             return {}
-        dist = self.actor.get_dist(flat)
-        new_logp = dist.log_prob(flat.get(ACTOR_KEYS["action"]))
-        logratio = (new_logp - old_logp)[alive]
+        new_logp = self.actor.get_dist(mb.clone(False)).log_prob(mb.get(ACTOR_KEYS["action"]))
+        logratio = (new_logp - mb.get(ACTOR_KEYS["log_prob"]))[alive]
         ratio = logratio.exp()
-        value = self.critic(flat.clone(False)).get(ACTOR_KEYS["value"]).squeeze(-1)[alive]
-        target = flat.get(("agents", "value_target")).squeeze(-1)[alive]
-        var = target.var() if target.numel() > 1 else torch.tensor(0.0)
-        ev = float("nan") if var == 0 else float(1 - (target - value).var() / var)
-        return {
-            "approx_kl": float(((ratio - 1) - logratio).mean()),
-            "clipfrac": float(((ratio - 1).abs() > self.cfg.clip_epsilon).float().mean()),
-            "explained_variance": ev,
-        }
+        out = {"approx_kl": float(((ratio - 1) - logratio).mean())}
+        clip = getattr(self.cfg, "clip_epsilon", None)
+        if clip is not None:
+            out["clipfrac"] = float(((ratio - 1).abs() > clip).float().mean())
+        return out
 
     # -- checkpoints --------------------------------------------------------------------------
     def state_dict(self) -> dict:
@@ -156,8 +184,6 @@ class MAA2C(Algorithm):
     name = "maa2c"
 
     def make_loss(self):
-        from torchrl.objectives import A2CLoss
-
         return A2CLoss(self.actor, self.critic, entropy_coeff=self.cfg.entropy_coeff,
                        critic_coeff=self.cfg.critic_coeff, loss_critic_type="l2")
 
@@ -166,8 +192,6 @@ class MAPPO(Algorithm):
     name = "mappo"
 
     def make_loss(self):
-        from torchrl.objectives.multiagent import MAPPOLoss
-
         return MAPPOLoss(self.actor, self.critic, clip_epsilon=self.cfg.clip_epsilon,
                          entropy_coeff=self.cfg.entropy_coeff, critic_coeff=self.cfg.critic_coeff,
                          loss_critic_type="l2",
@@ -181,8 +205,6 @@ class MAACKTR(MAA2C):
     name = "maacktr"
 
     def make_optimizers(self):
-        from .kfac import KFACOptimizer
-
         k = self.cfg.kfac
         kw = dict(lr=k.lr, momentum=k.momentum, stat_decay=k.stat_decay, damping=k.damping,
                   kl_clip=k.kl_clip, Ts=k.Ts, Tf=k.Tf)
@@ -216,4 +238,17 @@ class MAACKTR(MAA2C):
         critic_opt.step()
 
 
-ALGORITHMS = {"maa2c": MAA2C, "mappo": MAPPO, "maacktr": MAACKTR, "ldpd": MAA2C}
+def algorithm_class(name: str) -> type[Algorithm]:
+    """The Algorithm class ``ldpd.students.config.ALGORITHMS`` names for ``name``."""
+    algo_schema(name)  # an unknown name fails with the allowed ones
+    return globals()[ALGORITHMS[name][1]]
+
+
+def make_algorithm(cfg, actor: nn.Module, critic: nn.Module) -> Algorithm:
+    """The algorithm of ``cfg`` (a run's ``algo`` node, its schema's dataclass, or just an
+    algorithm name for its defaults) over ``actor`` and ``critic``."""
+    if isinstance(cfg, str):
+        cfg = algo_config({"name": cfg})
+    elif not isinstance(cfg, DictConfig):
+        cfg = OmegaConf.structured(cfg)
+    return algorithm_class(cfg.name)(cfg, actor, critic)

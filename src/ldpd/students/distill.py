@@ -12,11 +12,7 @@ from __future__ import annotations
 import torch
 from tensordict import TensorDictBase
 
-
-TEACHER_PROBS = ("agents", "teacher_probs")
-TEACHER_VALID = ("agents", "teacher_valid")
-TEACHER_ACTION = ("agents", "teacher_action")
-
+from ldpd.vocab import ALIVE, TEACHER_PROBS, TEACHER_VALID
 
 def kl_divergence(teacher_probs: torch.Tensor, student_logp: torch.Tensor) -> torch.Tensor:
     """KL(p_T || p_S) per row; zero-probability teacher actions contribute nothing (not NaN)."""
@@ -32,7 +28,7 @@ def kl_to_teacher(actor, td: TensorDictBase) -> torch.Tensor | None:
     """Mean KL(teacher || student) over alive slots with a valid teacher answer, or None."""
     if TEACHER_PROBS not in td.keys(True):
         return None
-    valid = td.get(TEACHER_VALID) & td.get(("agents", "alive"))
+    valid = td.get(TEACHER_VALID) & td.get(ALIVE)
     if not valid.any():
         return None
     dist = actor.get_dist(td.clone(False))

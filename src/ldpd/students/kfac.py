@@ -59,6 +59,7 @@ from functools import partial
 from typing import Any
 
 import torch
+from tensordict.nn import TensorDictParams
 from torch import Tensor, nn
 
 __all__ = ["KFACOptimizer"]
@@ -67,10 +68,6 @@ _EIG_FLOOR = 0.0  # eigenvalues are clamped to >= this (negative ones are round-
 
 
 def _is_tensordict_params(module: nn.Module) -> bool:
-    try:
-        from tensordict.nn import TensorDictParams
-    except Exception:  # pragma: no cover - tensordict is a hard dependency of torchrl
-        return False
     return isinstance(module, TensorDictParams)
 
 

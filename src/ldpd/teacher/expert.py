@@ -44,6 +44,8 @@ from dataclasses import dataclass
 from typing import Any
 
 from ldpd.teacher.enhancer import ACTIONS, record_from_text
+from ldpd.teacher.llm import register_custom_provider
+from ldpd.teacher.tools import ToolContext, run_tool
 
 __all__ = [
     "PROVIDER",
@@ -189,8 +191,6 @@ def expert_decide(lane: dict, conflict: dict | None, resolution: dict | None, cf
 def expert_action(scene: Any, vehicle_id: int, cfg: ExpertConfig | None = None, ctx: Any = None) -> tuple[int, str]:
     """The expert's action index and thought for ``vehicle_id``, calling the tools directly (with
     a JSON round trip, exactly as the model sees them)."""
-    from ldpd.teacher.tools import ToolContext, run_tool
-
     ctx = ctx or ToolContext(scene)
     res = {n: json.loads(json.dumps(run_tool(n, {"vehicle_id": int(vehicle_id)}, ctx), sort_keys=True)) for n in EXPERT_TOOLS}
     name, thought = expert_decide(res["lane_query"], res["conflict_check"], res["conflict_resolution"], cfg)
@@ -279,7 +279,7 @@ _cls: Any = None
 def _expert_class() -> type:
     global _cls
     if _cls is None:
-        from ldpd.teacher.llm import LocalModel
+        from ldpd.teacher.llm import LocalModel  # built on first use: it imports litellm
 
         class ExpertModel(LocalModel):  # type: ignore[misc, valid-type]
             """In-process ReAct expert (see the module docstring)."""
@@ -299,8 +299,6 @@ def _expert_class() -> type:
 def register_expert(name: str = PROVIDER, cfg: ExpertConfig | dict | None = None) -> Any:
     """Register the expert as litellm provider ``name`` (idempotent); returns the handler.
     Model strings ``"<name>/<anything>"`` are then served in-process."""
-    from ldpd.teacher.llm import register_custom_provider
-
     if isinstance(cfg, dict):
         cfg = ExpertConfig(**cfg)
     cfg = cfg or ExpertConfig()

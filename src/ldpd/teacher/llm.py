@@ -18,9 +18,9 @@ Guarantees:
 * ``complete_many`` is one concurrent round: all requests run at once (bounded by
   ``concurrency``), results come back in request order, and it never raises because one request
   failed; each failure is an ``LLMResponse`` with ``error`` set to a short category string.
-* Every real call is bounded: litellm's ``timeout`` is per attempt, so each call is also wrapped
-  in ``asyncio.wait_for(timeout_s * (num_retries + 1) + slack)``. ``num_retries`` is always
-  passed explicitly (litellm's own default would retry twice).
+* Every real call is bounded: litellm's ``timeout`` is per attempt, and each attempt is also
+  wrapped in ``asyncio.wait_for(timeout_s + slack)``; litellm is always called with
+  ``num_retries=0`` (its own default would retry twice) and this module retries itself.
 * All litellm work runs on ONE private event loop in ONE daemon thread ("ldpd-llm-loop") shared
   by every client in the process, so sync callers can call ``complete_many`` repeatedly from any
   thread, no thread or loop is created per call, and litellm's cached HTTP clients stay bound to
@@ -32,6 +32,17 @@ Guarantees:
 * litellm is imported lazily (first request, first ``LocalModel`` access), never when
   ``ldpd.teacher.llm`` is imported, and ``LITELLM_LOCAL_MODEL_COST_MAP=True`` is set before that
   import so litellm never tries to download its price map.
+* Misbehaving endpoints cannot hold a round: ``round_timeout_s`` is a deadline for the whole
+  round (requests still running are cancelled, their HTTP requests aborted, and they fail as
+  ``deadline``); a circuit breaker stops sending for ``breaker_cooldown_s`` after
+  ``breaker_failures`` consecutive endpoint failures (``circuit_open``, no request made), then
+  lets one probe through; identical prompts within a round are sent once (``deduplicated``).
+* Setup errors (``connection_refused``, ``no_provider``, ``auth``, ``context_overflow``) are the
+  one exception to "never raises": after ``setup_failures`` consecutive identical ones,
+  ``complete_many`` raises :class:`LLMSetupError` naming the model, the api_base and the fix.
+* Retries are ours (litellm and the OpenAI SDK are called with ``num_retries=0``): each retry is
+  counted (``retries``, ``retries/<category>``) and logged once per category; the per-retry and
+  per-request INFO lines of ``openai._base_client``, ``httpx`` and ``LiteLLM`` are silenced.
 
 In-process models (the ReAct "expert" planner) subclass :class:`LocalModel` and are registered
 with :func:`register_custom_provider`; ``model="<name>/<anything>"`` is then served in-process
@@ -43,13 +54,16 @@ from __future__ import annotations
 import asyncio
 import atexit
 import concurrent.futures
+import copy
 import json
 import logging
 import math
 import os
+import random
+import re
 import threading
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import TYPE_CHECKING, Any, Literal
 
 # Must precede every `import litellm` in this process (ours are all lazy, below).
@@ -72,6 +86,8 @@ __all__ = [
     "LLMRequest",
     "LLMResponse",
     "LLMStats",
+    "LLMSetupError",
+    "SETUP_CATEGORIES",
     "LocalModel",
     "register_custom_provider",
     "categorize_error",
@@ -83,8 +99,21 @@ log = logging.getLogger(__name__)
 CacheMode = Literal["readwrite", "read", "replay", "off"]
 CACHE_MODES = ("readwrite", "read", "replay", "off")
 
-#: seconds added to ``timeout_s * (num_retries + 1)`` for the per-request asyncio guard
+#: seconds added to ``timeout_s`` for the asyncio guard of each attempt
 GUARD_SLACK_S = 0.5
+#: at the round deadline, how long cancelled requests get to unwind (close their connections)
+CANCEL_GRACE_S = 0.5
+#: cap of the exponential retry backoff (seconds)
+MAX_BACKOFF_S = 8.0
+
+#: errors that mean the run is misconfigured: the same request can never succeed
+SETUP_CATEGORIES = ("connection_refused", "no_provider", "auth", "context_overflow")
+# errors of the endpoint itself: counted by the circuit breaker (http_5xx matched by prefix)
+_BREAKER_CATEGORIES = frozenset({"connection", "connection_refused", "timeout", "deadline", "http_429"})
+# errors worth another attempt
+_RETRYABLE = frozenset({"connection", "timeout", "http_408", "http_409", "http_429"})
+# errors after which no request can be said to have been served: not counted in `requests`
+_CLIENT_SIDE = frozenset({"connection_refused", "no_provider", "auth", "context_overflow"})
 
 # `extra` keys that do not change the answer and so are left out of the cache key.
 _TRANSPORT_KEYS = frozenset(
@@ -117,8 +146,27 @@ def _litellm() -> Any:
                 import litellm
 
                 litellm.suppress_debug_info = True  # no "Give Feedback / Get Help" banners
+                _quiet_transport_loggers()
                 _litellm_mod = litellm
     return _litellm_mod
+
+
+def _quiet_transport_loggers() -> None:
+    """Silence the per-request / per-retry INFO lines of litellm ("LiteLLM completion() model=
+    ..."), the OpenAI SDK ("Retrying request in ...") and httpx ("HTTP Request: POST ...").
+
+    Only loggers nobody configured (level NOTSET) are raised to WARNING, and not when the user
+    asked for them with ``LITELLM_LOG`` / ``OPENAI_LOG``; warnings and errors still get through.
+    """
+    names = ["httpx", "httpcore"]
+    if not os.environ.get("LITELLM_LOG"):
+        names += ["LiteLLM", "LiteLLM Router", "LiteLLM Proxy"]
+    if not os.environ.get("OPENAI_LOG"):
+        names += ["openai", "openai._base_client"]
+    for name in names:
+        lg = logging.getLogger(name)
+        if lg.level == logging.NOTSET:
+            lg.setLevel(logging.WARNING)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -158,10 +206,17 @@ class LLMResponse:
     error: str | None
     tag: str = ""
     detail: str | None = None
+    finish_reason: str | None = None  # as the server said: "stop", "tool_calls", "length", ...
 
     @property
     def ok(self) -> bool:
         return self.error is None
+
+    @property
+    def truncated(self) -> bool:
+        """The server cut the answer off (``finish_reason="length"``: ``max_tokens`` or its
+        context was reached); the answer is returned as is (``ok``) and never cached."""
+        return self.finish_reason == "length"
 
     def assistant_message(self) -> dict:
         """This answer as an OpenAI assistant message, ready to append to the conversation
@@ -196,12 +251,21 @@ class LLMStats:
     free and counted in ``cache_hits``.
     """
 
-    calls: int = 0  # requests handed to the client (everything)
-    requests: int = 0  # real calls made (each may include litellm retries)
+    calls: int = 0  # requests handed to the client (everything, duplicates included)
+    requests: int = 0  # real calls served by the endpoint (each may include retries); see docs/llm.md
     cache_hits: int = 0
-    errors: dict[str, int] = field(default_factory=dict)  # by category, incl. budget/replay_miss
+    errors: dict[str, int] = field(default_factory=dict)  # failed responses by category
     timeouts: int = 0
     budget_exhausted: int = 0  # requests refused because max_requests was reached
+    deadlines: int = 0  # requests still unanswered at the round deadline (cancelled)
+    circuit_open: int = 0  # requests refused by the open circuit breaker (no call made)
+    breaker_opens: int = 0  # times the circuit breaker opened
+    deduplicated: int = 0  # duplicates of a prompt already in the round (answered by its one call)
+    truncated: int = 0  # answers cut off by the server (finish_reason="length")
+    retries: int = 0  # retry attempts (after a retryable failure)
+    retry_reasons: dict[str, int] = field(default_factory=dict)  # retries by the failure's category
+    client_errors: int = 0  # calls that failed without being served: 4xx, connection refused, setup
+    setup_errors: int = 0  # LLMSetupError raised
     prompt_tokens: int = 0
     completion_tokens: int = 0
     cost: float = 0.0  # USD, sum over successful real calls whose price litellm knows
@@ -216,12 +280,14 @@ class LLMStats:
     def to_dict(self, prefix: str = "") -> dict[str, float]:
         flat: dict[str, float] = {}
         for k, v in asdict(self).items():
-            if k == "errors":
+            if k in ("errors", "retry_reasons"):
                 continue
             flat[prefix + k] = float(v) if isinstance(v, float) else int(v)
         flat[prefix + "errors"] = int(sum(self.errors.values()))
         for cat, n in sorted(self.errors.items()):
             flat[f"{prefix}errors/{cat}"] = int(n)
+        for cat, n in sorted(self.retry_reasons.items()):
+            flat[f"{prefix}retries/{cat}"] = int(n)
         flat[prefix + "cost_complete"] = int(self.cost_complete)
         real = max(self.requests, 1)
         flat[prefix + "latency_mean_s"] = self.latency_s / real if self.requests else 0.0
@@ -240,22 +306,46 @@ def _chain(exc: BaseException) -> list[BaseException]:
 _TIMEOUT_NAMES = frozenset({"Timeout", "APITimeoutError", "TimeoutException", "ReadTimeout", "ConnectTimeout", "PoolTimeout"})
 _CONNECT_NAMES = frozenset({"APIConnectionError", "ConnectError", "RemoteProtocolError", "ReadError"})
 _TRANSPORT_MODULES = frozenset({"litellm", "openai", "httpx", "httpcore", "aiohttp", "anyio", "h11", "h2", "ssl", "socket"})
+_AUTH_NAMES = frozenset({"AuthenticationError", "PermissionDeniedError"})
+_MISSING_KEY_RE = re.compile(
+    r"missing (?:[\w-]+ )?(?:api[ _-]?key|credentials)|api_key client option must be set|no api key (?:was )?(?:provided|set)",
+    re.I,
+)
+_CONTEXT_RE = re.compile(
+    r"maximum context length|context length is|context window|exceeds? (?:the )?(?:available )?context"
+    r"|context_length_exceeded|exceed_context_size|prompt is too long|maximum context limit"
+    r"|longer than the model's context|too many tokens in the prompt",
+    re.I,
+)
 
 
 def categorize_error(exc: BaseException) -> str:
     """Short, stable category for an exception raised by a litellm call.
 
-    ``"timeout"``, ``"bad_response"`` (unparseable / no choices), ``"connection"`` (refused,
-    reset, DNS), ``"http_<status>"`` (e.g. ``"http_500"``, ``"http_429"``, ``"http_401"``),
-    else ``"exception:<TypeName>"`` of the innermost cause (e.g. a crashing ``LocalModel``).
+    ``"timeout"``; the setup errors ``"context_overflow"`` (the server says the prompt exceeds its
+    context), ``"no_provider"`` (litellm cannot map the model name to a provider),
+    ``"connection_refused"`` (nothing listens at the address), ``"auth"`` (HTTP 401/403 or a
+    missing key); ``"bad_response"`` (unparseable / no choices); ``"connection"`` (reset, DNS,
+    ...); ``"http_<status>"`` (e.g. ``"http_500"``, ``"http_429"``); else
+    ``"exception:<TypeName>"`` of the innermost cause (e.g. a crashing ``LocalModel``).
     """
     chain = _chain(exc)
     msg = str(exc)
+    texts = " | ".join(str(x) for x in chain)
+    names = {type(x).__name__ for x in chain}
     for x in chain:
         if isinstance(x, (asyncio.TimeoutError, TimeoutError)) or type(x).__name__ in _TIMEOUT_NAMES:
             return "timeout"
     if "Request timed out" in msg:
         return "timeout"
+    if "ContextWindowExceededError" in names or _CONTEXT_RE.search(texts):
+        return "context_overflow"
+    if "LLM Provider NOT provided" in texts:
+        return "no_provider"
+    if any(isinstance(x, ConnectionRefusedError) for x in chain) or re.search(r"connection refused|errno 111\b", texts, re.I):
+        return "connection_refused"
+    if names & _AUTH_NAMES or _MISSING_KEY_RE.search(texts):
+        return "auth"
     if (
         any(isinstance(x, json.JSONDecodeError) for x in chain)
         or "Empty or invalid response" in msg
@@ -275,14 +365,138 @@ def categorize_error(exc: BaseException) -> str:
         if isinstance(x, ConnectionError) or type(x).__name__ in _CONNECT_NAMES:
             return "connection"
     # the first HTTP status in the chain that came from a real response
+    code: Any = None
     for x in chain:
-        code = getattr(x, "status_code", None)
-        if isinstance(code, int) and 100 <= code < 600 and getattr(x, "response", None) is not None:
-            return f"http_{code}"
-    code = getattr(exc, "status_code", None)
-    if isinstance(code, int) and 100 <= code < 600:
+        c = getattr(x, "status_code", None)
+        if isinstance(c, int) and 100 <= c < 600 and getattr(x, "response", None) is not None:
+            code = c
+            break
+    if code is None:
+        c = getattr(exc, "status_code", None)
+        code = c if isinstance(c, int) and 100 <= c < 600 else None
+    if code in (401, 403):
+        return "auth"
+    if code is not None:
         return f"http_{code}"
     return f"exception:{type(exc).__name__}"
+
+
+def _is_breaker_failure(cat: str) -> bool:
+    return cat in _BREAKER_CATEGORIES or (cat.startswith("http_5") and len(cat) == 8)
+
+
+def _is_client_side(cat: str) -> bool:
+    return cat in _CLIENT_SIDE or (cat.startswith("http_4") and len(cat) == 8)
+
+
+class LLMSetupError(RuntimeError):
+    """The run is misconfigured, so every request would fail the same way.
+
+    Raised by ``complete_many`` / ``acomplete_many`` after ``setup_failures`` consecutive failures
+    of one setup category (:data:`SETUP_CATEGORIES`): ``connection_refused``, ``no_provider``,
+    ``auth``, ``context_overflow``. ``str(err)`` is one message naming the model, the api_base
+    and what to do; it never contains an API key.
+    """
+
+    def __init__(self, category: str, message: str, *, model: str | None = None, api_base: str | None = None,
+                 detail: str | None = None, failures: int = 0) -> None:
+        super().__init__(message)
+        self.category = category
+        self.message = message
+        self.model = model
+        self.api_base = api_base
+        self.detail = detail
+        self.failures = failures
+
+    def __reduce__(self) -> Any:  # picklable across worker processes
+        return (_rebuild_setup_error, (self.category, self.message, self.model, self.api_base, self.detail, self.failures))
+
+
+def _rebuild_setup_error(category: str, message: str, model: str | None, api_base: str | None,
+                         detail: str | None, failures: int) -> LLMSetupError:
+    return LLMSetupError(category, message, model=model, api_base=api_base, detail=detail, failures=failures)
+
+
+def _setup_message(category: str, model: str, api_base: str | None, n: int, detail: str | None,
+                   api_key_env: str | None) -> str:
+    where = api_base or "(no api_base: the provider's default endpoint)"
+    head = f"LLM setup error ({category}) for model {model!r} at {where}: {n} consecutive requests failed the same way"
+    if category == "connection_refused":
+        fix = (f"nothing is listening at {where}. Start the server (llama.cpp: `llama-server -m MODEL --port PORT`, "
+               "vLLM: `vllm serve MODEL --port PORT`, Ollama: `ollama serve`) or fix api_base "
+               "(e.g. teacher.api_base=http://127.0.0.1:8080/v1).")
+    elif category == "no_provider":
+        name = model.split("/", 1)[-1]
+        fix = (f"litellm cannot map the model name {model!r} to a provider. Write it with a provider prefix: "
+               f"openai/{name} with api_base=http://HOST:PORT/v1 for an OpenAI-compatible server (llama.cpp, vLLM), "
+               f"ollama_chat/{name} for Ollama, or a hosted name such as gpt-4o-mini / anthropic/<model>.")
+    elif category == "auth":
+        var = f"the environment variable {api_key_env}" if api_key_env else             "the provider's usual variable (OPENAI_API_KEY, ANTHROPIC_API_KEY, GEMINI_API_KEY, ...) or name one with api_key_env"
+        fix = f"the endpoint rejected the credentials or no API key was found. Set the key in {var}."
+    elif category == "context_overflow":
+        fix = ("the server says the prompt exceeds its context. Give the server a larger context (llama.cpp: -c/--ctx-size, "
+               "vLLM: --max-model-len, Ollama: num_ctx) or shorten the conversation (teacher.max_turns, teacher.max_tokens).")
+    else:  # pragma: no cover - only the categories above are raised
+        fix = "check the model, api_base and key."
+    last = f" Last error: {detail}" if detail else ""
+    return f"{head}; {fix}{last}"
+
+
+class _Breaker:
+    """Consecutive-failure circuit breaker of one client's endpoint.
+
+    closed -> (``threshold`` consecutive endpoint failures) -> open (refuse for ``cooldown_s``)
+    -> half-open (one probe request) -> closed on its success / open again on its failure.
+    """
+
+    def __init__(self, threshold: int | None, cooldown_s: float) -> None:
+        self.threshold = threshold if threshold and threshold > 0 else None
+        self.cooldown_s = float(cooldown_s)
+        self.state = "closed"
+        self.failures = 0
+        self.opened_at = 0.0
+        self.probing = False
+        self.last: str | None = None
+
+    def allow(self) -> str | None:
+        """``"pass"`` / ``"probe"`` to send, ``None`` to refuse (open, or a probe in flight)."""
+        if self.threshold is None or self.state == "closed":
+            return "pass"
+        if self.state == "open" and time.monotonic() - self.opened_at >= self.cooldown_s:
+            self.state, self.probing = "half_open", True
+            return "probe"
+        return None
+
+    def record(self, failure: bool | None, ticket: str, cat: str | None) -> str | None:
+        """Outcome of one attempt (``None``: neutral, e.g. no request reached the endpoint).
+        Returns ``"opened"``, ``"reopened"`` or ``"closed"`` when the state changed."""
+        if self.threshold is None:
+            return None
+        if ticket == "probe":
+            self.probing = False
+            if failure is None:  # the probe never reached the endpoint: let the next request probe
+                self.state = "open"
+                self.opened_at = time.monotonic() - self.cooldown_s
+                return None
+            if failure:
+                self.state, self.opened_at, self.last = "open", time.monotonic(), cat
+                return "reopened"
+            self.state, self.failures = "closed", 0
+            return "closed"
+        if failure is None:
+            return None
+        if not failure:
+            self.failures = 0
+            if self.state != "closed" and not self.probing:  # a late answer: the endpoint is alive
+                self.state = "closed"
+                return "closed"
+            return None
+        self.failures += 1
+        self.last = cat
+        if self.state == "closed" and self.failures >= self.threshold:
+            self.state, self.opened_at = "open", time.monotonic()
+            return "opened"
+        return None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -405,6 +619,21 @@ def _get(obj: Any, name: str, default: Any = None) -> Any:
     return getattr(obj, name, default)
 
 
+@dataclass
+class _Job:
+    """Book-keeping of one (unique) request of a round, shared by the round and its task."""
+
+    request: LLMRequest
+    key: str
+    reserved: bool = False  # holds one unit of the max_requests budget
+    sent: bool = False  # passed the breaker and went out (or is about to)
+    in_flight: bool = False  # an attempt is awaiting the endpoint right now
+    ticket: str | None = None  # the breaker's "pass" / "probe" for this request
+    deadline: bool = False  # cancelled by the round deadline
+    t0: float = 0.0
+    result: LLMResponse | None = None  # set as soon as the answer is known (before the cache write)
+
+
 class LLMClient:
     """Robust chat client for one model (see the module docstring and docs/llm.md).
 
@@ -416,9 +645,12 @@ class LLMClient:
         api_key_env: name of the environment variable holding the key; by default litellm reads
             the provider's usual variable (``OPENAI_API_KEY``, ``ANTHROPIC_API_KEY``, ...). For an
             ``openai/`` model with ``api_base`` and no key at all, a dummy key is sent (local
-            servers ignore it; the OpenAI SDK refuses to run without one).
-        timeout_s: per-attempt timeout (litellm ``timeout``).
-        num_retries: litellm retries after a failed attempt (0 = one attempt).
+            servers ignore it; the OpenAI SDK refuses to run without one). A named variable that
+            is not set fails the request as ``auth`` without calling.
+        timeout_s: per-attempt timeout (litellm ``timeout``; each attempt is also guarded by
+            ``asyncio.wait_for(timeout_s + 0.5 s)``).
+        num_retries: retries after a retryable failure (``timeout``, ``connection``, ``http_5xx``,
+            ``http_408/409/429``), 0 = one attempt. Done here, not by litellm / the OpenAI SDK.
         max_requests: budget of real calls for this client's lifetime; beyond it requests return
             ``error="budget"`` without calling. Cache hits are free. ``None`` = unlimited.
         cache_dir: directory of the shared :class:`~ldpd.teacher.cache.DiskCache` (``None`` =
@@ -434,6 +666,21 @@ class LLMClient:
         extra: further litellm kwargs (``top_p``, ``seed``, ``stop``, ``tool_choice``,
             ``response_format``, ``extra_headers``, ...). All but transport-only keys
             (``extra_headers``, ``metadata``, ...) enter the cache key. ``api_key`` is refused.
+        round_timeout_s: deadline of one ``complete_many`` round in seconds (``None`` = off). At
+            the deadline the requests still running are cancelled (their HTTP requests aborted)
+            and fail as ``deadline``; the round returns.
+        breaker_failures: consecutive endpoint failures (``connection``, ``connection_refused``,
+            ``timeout``, ``deadline``, ``http_5xx``, ``http_429``; one per attempt) that open the
+            circuit breaker; ``None`` or 0 = no breaker.
+        breaker_cooldown_s: how long an open breaker refuses requests (``circuit_open``, no call)
+            before it lets one probe request through (half-open).
+        setup_failures: consecutive failures of one setup category (``connection_refused``,
+            ``no_provider``, ``auth``, ``context_overflow``) after which ``complete_many`` raises
+            :class:`LLMSetupError`; ``None`` or 0 = never raise.
+        retry_backoff_s: wait before the first retry, doubled for each further one (capped at
+            8 s, jittered down by up to 25 %).
+        dedupe: send identical requests of one round (same cache key) once; every duplicate gets
+            a copy of that answer (counted in ``deduplicated``).
     """
 
     def __init__(
@@ -451,6 +698,12 @@ class LLMClient:
         concurrency: int = 16,
         supports_tools: bool | None = None,
         extra: dict[str, Any] | None = None,
+        round_timeout_s: float | None = None,
+        breaker_failures: int | None = 5,
+        breaker_cooldown_s: float = 30.0,
+        setup_failures: int | None = 3,
+        retry_backoff_s: float = 0.25,
+        dedupe: bool = True,
     ) -> None:
         if cache_mode not in CACHE_MODES:
             raise ValueError(f"cache_mode must be one of {CACHE_MODES}, got {cache_mode!r}")
@@ -460,6 +713,16 @@ class LLMClient:
             raise ValueError("num_retries must be >= 0")
         if concurrency < 1:
             raise ValueError("concurrency must be >= 1")
+        if round_timeout_s is not None and round_timeout_s <= 0:
+            raise ValueError("round_timeout_s must be > 0 or None")
+        if breaker_failures is not None and breaker_failures < 0:
+            raise ValueError("breaker_failures must be >= 0 or None")
+        if breaker_cooldown_s < 0:
+            raise ValueError("breaker_cooldown_s must be >= 0")
+        if setup_failures is not None and setup_failures < 0:
+            raise ValueError("setup_failures must be >= 0 or None")
+        if retry_backoff_s < 0:
+            raise ValueError("retry_backoff_s must be >= 0")
         extra = dict(extra or {})
         bad = sorted(_FORBIDDEN_EXTRA & extra.keys())
         if bad:
@@ -479,23 +742,44 @@ class LLMClient:
         self.concurrency = int(concurrency)
         self.supports_tools = supports_tools
         self.extra = extra
+        self.round_timeout_s = None if round_timeout_s is None else float(round_timeout_s)
+        self.breaker_failures = int(breaker_failures) if breaker_failures else None
+        self.breaker_cooldown_s = float(breaker_cooldown_s)
+        self.setup_failures = int(setup_failures) if setup_failures else None
+        self.retry_backoff_s = float(retry_backoff_s)
+        self.dedupe = bool(dedupe)
         self.stats = LLMStats()
         self._reserved = 0  # real calls started (budget accounting)
         self._warned: set[str] = set()
         self._registered = False
+        self._breaker = _Breaker(self.breaker_failures, self.breaker_cooldown_s)
+        self._setup_streak: dict[str, int] = {}  # consecutive failures per setup category
+        self._setup_trip: tuple[str, int, str | None] | None = None  # (category, n, detail) to raise
+        self._rng = random.Random(0)  # backoff jitter (private: never touches the global `random`)
 
     def __repr__(self) -> str:
         return f"LLMClient(model={self.model!r}, api_base={self.api_base!r})"
 
     # -- public API ----------------------------------------------------------------------------
     @property
+    def attempt_guard_s(self) -> float:
+        """Hard wall-clock bound of one attempt: ``timeout_s + slack``."""
+        return self.timeout_s + GUARD_SLACK_S
+
+    @property
     def guard_s(self) -> float:
-        """Hard wall-clock bound of one request: ``timeout_s * (num_retries + 1) + slack``."""
-        return self.timeout_s * (self.num_retries + 1) + GUARD_SLACK_S
+        """Hard wall-clock bound of one request, retries and their backoff included."""
+        backoff = sum(self._backoff_base(k) for k in range(1, self.num_retries + 1))
+        return (self.num_retries + 1) * self.attempt_guard_s + backoff
 
     @property
     def requests_left(self) -> int | None:
         return None if self.max_requests is None else max(self.max_requests - self._reserved, 0)
+
+    @property
+    def breaker_state(self) -> str:
+        """``"closed"``, ``"open"`` or ``"half_open"`` (``"closed"`` when there is no breaker)."""
+        return self._breaker.state
 
     @property
     def tools_supported(self) -> bool:
@@ -512,7 +796,8 @@ class LLMClient:
         return self.complete_many([request])[0]
 
     def complete_many(self, requests: list[LLMRequest]) -> list[LLMResponse]:
-        """One concurrent round. Results are in request order; never raises per request.
+        """One concurrent round. Results are in request order; never raises per request, only
+        :class:`LLMSetupError` once a setup error has repeated ``setup_failures`` times.
 
         Callable repeatedly from sync code in any thread (also from a thread whose own event loop
         is running, though async code should prefer :meth:`acomplete_many`). Must not be called
@@ -524,13 +809,15 @@ class LLMClient:
         if _RUNNER.in_loop_thread():
             raise RuntimeError("complete_many called on the LLM loop thread; use `await acomplete_many(...)`")
         try:
-            return _RUNNER.run(self._round(reqs), timeout=self._round_bound(len(reqs)))
+            out = _RUNNER.run(self._round(reqs), timeout=self._round_bound(len(reqs)))
         except concurrent.futures.TimeoutError:
             # Should not happen (every request has its own guard); never hang the caller.
             log.warning("llm round of %d exceeded its outer bound; reporting timeouts", len(reqs))
             for _ in reqs:
                 self._count_error("timeout")
-            return [LLMResponse.failure("timeout", tag=r.tag, detail="round bound exceeded") for r in reqs]
+            out = [LLMResponse.failure("timeout", tag=r.tag, detail="round bound exceeded") for r in reqs]
+        self._raise_setup_error()
+        return out
 
     async def acomplete_many(self, requests: list[LLMRequest]) -> list[LLMResponse]:
         """Async twin of :meth:`complete_many`, awaitable from any event loop."""
@@ -538,23 +825,28 @@ class LLMClient:
         if not reqs:
             return []
         if _RUNNER.in_loop_thread():
-            return await self._round(reqs)
-        fut = asyncio.run_coroutine_threadsafe(self._round(reqs), _RUNNER.loop())
-        try:
-            return await asyncio.wait_for(asyncio.wrap_future(fut), self._round_bound(len(reqs)))
-        except asyncio.TimeoutError:
-            fut.cancel()
-            for _ in reqs:
-                self._count_error("timeout")
-            return [LLMResponse.failure("timeout", tag=r.tag, detail="round bound exceeded") for r in reqs]
+            out = await self._round(reqs)
+        else:
+            fut = asyncio.run_coroutine_threadsafe(self._round(reqs), _RUNNER.loop())
+            try:
+                out = await asyncio.wait_for(asyncio.wrap_future(fut), self._round_bound(len(reqs)))
+            except asyncio.TimeoutError:
+                fut.cancel()
+                for _ in reqs:
+                    self._count_error("timeout")
+                out = [LLMResponse.failure("timeout", tag=r.tag, detail="round bound exceeded") for r in reqs]
+        self._raise_setup_error()
+        return out
 
     def stats_dict(self, prefix: str = "") -> dict[str, float]:
         """Flat counters, e.g. ``{"requests": 3, "errors/timeout": 1, ...}``; pass
         ``prefix="teacher/"`` for metric names like ``teacher/requests``."""
-        return self.stats.to_dict(prefix)
+        out = self.stats.to_dict(prefix)
+        out[prefix + "breaker_open"] = int(self._breaker.state != "closed")
+        return out
 
     def reset_stats(self) -> None:
-        """Zero the counters (the budget is not refilled)."""
+        """Zero the counters (the budget is not refilled, the breaker keeps its state)."""
         self.stats = LLMStats()
 
     def cache_key(self, request: LLMRequest) -> str:
@@ -563,8 +855,13 @@ class LLMClient:
 
     # -- internals -----------------------------------------------------------------------------
     def _round_bound(self, n: int) -> float:
+        if self.round_timeout_s is not None:
+            return self.round_timeout_s + CANCEL_GRACE_S + 10.0
         waves = math.ceil(n / self.concurrency)
         return waves * self.guard_s + 10.0
+
+    def _backoff_base(self, attempt: int) -> float:
+        return min(self.retry_backoff_s * 2 ** (attempt - 1), MAX_BACKOFF_S)
 
     def _key_material(self, request: LLMRequest) -> dict[str, Any]:
         return {
@@ -576,11 +873,14 @@ class LLMClient:
             "params": {k: v for k, v in self.extra.items() if k not in _TRANSPORT_KEYS},
         }
 
+    def _missing_key(self) -> str | None:
+        """Why the configured key is missing, or None."""
+        if self.api_key_env and not os.environ.get(self.api_key_env):
+            return f"environment variable {self.api_key_env} (api_key_env) is not set"
+        return None
+
     def _api_key(self) -> str | None:
         key = os.environ.get(self.api_key_env) if self.api_key_env else None
-        if self.api_key_env and not key and "missing_key" not in self._warned:
-            self._warned.add("missing_key")
-            log.warning("llm: environment variable %s is not set", self.api_key_env)
         if not key and self.api_base and _provider_of(self.model) in _OPENAI_COMPATIBLE:
             if not os.environ.get("OPENAI_API_KEY"):
                 key = _DUMMY_KEY
@@ -622,6 +922,10 @@ class LLMClient:
             self.stats.timeouts += 1
         elif cat == "budget":
             self.stats.budget_exhausted += 1
+        elif cat == "deadline":
+            self.stats.deadlines += 1
+        elif cat == "circuit_open":
+            self.stats.circuit_open += 1
 
     def _fail(self, cat: str, request: LLMRequest, latency: float = 0.0, detail: str | None = None) -> LLMResponse:
         self._count_error(cat)
@@ -630,6 +934,85 @@ class LLMClient:
         log.log(level, "llm %s [%s] failed: %s%s", self.model, request.tag, cat, f" ({detail})" if detail else "")
         return LLMResponse.failure(cat, tag=request.tag, latency_s=latency, detail=detail)
 
+    # -- breaker, setup errors, retries ----------------------------------------------------------
+    def _breaker_note(self, cat: str | None, job: _Job) -> None:
+        """Feed one attempt's outcome (``None`` = success) to the circuit breaker."""
+        if cat is None:
+            failure: bool | None = False
+        elif _is_breaker_failure(cat):
+            failure = True
+        elif cat in ("no_provider", "auth") or cat.startswith("exception:"):
+            failure = None  # says nothing about the endpoint's health
+        else:  # the endpoint answered (bad_response, a 4xx, context_overflow)
+            failure = False
+        ticket = job.ticket or "pass"
+        change = self._breaker.record(failure, ticket, cat)
+        if ticket == "probe":
+            job.ticket = "pass"
+        where = f"{self.model} at {self.api_base or 'the provider endpoint'}"
+        if change == "opened":
+            self.stats.breaker_opens += 1
+            log.warning("llm %s: circuit breaker open after %d consecutive endpoint failures (last: %s); "
+                        "no requests for %.0f s (they fail as circuit_open), then one probe",
+                        where, self._breaker.threshold, cat, self.breaker_cooldown_s)
+        elif change == "reopened":
+            self.stats.breaker_opens += 1
+            log.warning("llm %s: circuit breaker probe failed (%s); open again for %.0f s",
+                        where, cat, self.breaker_cooldown_s)
+        elif change == "closed":
+            log.info("llm %s: circuit breaker closed (the endpoint answered)", where)
+
+    def _note_setup(self, cat: str | None, detail: str | None) -> None:
+        """Track consecutive setup failures of one request's final outcome (None = success)."""
+        if cat is None:
+            self._setup_streak.clear()
+            return
+        if cat not in SETUP_CATEGORIES or not self.setup_failures:
+            return
+        n = self._setup_streak.get(cat, 0) + 1
+        self._setup_streak[cat] = n
+        if n >= self.setup_failures and self._setup_trip is None:
+            self._setup_trip = (cat, n, detail)
+
+    def _raise_setup_error(self) -> None:
+        trip, self._setup_trip = self._setup_trip, None
+        if trip is None:
+            return
+        cat, n, detail = trip
+        n = max(n, self._setup_streak.get(cat, 0))  # the whole round's failures, not just the threshold
+        self.stats.setup_errors += 1
+        msg = _setup_message(cat, self.model, self.api_base, n, self._redact(detail or "", None) or None, self.api_key_env)
+        raise LLMSetupError(cat, msg, model=self.model, api_base=self.api_base, detail=detail, failures=n)
+
+    def _retryable(self, cat: str) -> bool:
+        return cat in _RETRYABLE or (cat.startswith("http_5") and len(cat) == 8)
+
+    def _note_retry(self, cat: str, attempt: int, request: LLMRequest) -> None:
+        self.stats.retries += 1
+        self.stats.retry_reasons[cat] = self.stats.retry_reasons.get(cat, 0) + 1
+        if f"retry:{cat}" not in self._warned:
+            self._warned.add(f"retry:{cat}")
+            log.info("llm %s [%s]: retrying after %s (attempt %d of %d); further retries after %s are only "
+                     "counted (retries/%s)", self.model, request.tag, cat, attempt + 1, self.num_retries + 1,
+                     cat, cat)
+
+    def _settle(self, job: _Job, cat: str | None) -> None:
+        """Count a request that went out: served (``requests``) or not (``client_errors``; the
+        budget unit is given back)."""
+        if cat is not None and _is_client_side(cat):
+            self.stats.client_errors += 1
+            if job.reserved:
+                job.reserved = False
+                self._reserved -= 1
+        else:
+            self.stats.requests += 1
+
+    def _release(self, job: _Job) -> None:
+        if job.reserved:
+            job.reserved = False
+            self._reserved -= 1
+
+    # -- cache -----------------------------------------------------------------------------------
     def _from_cache(self, key: str, request: LLMRequest) -> LLMResponse | None:
         if self.cache is None or self.cache_mode == "off":
             return None
@@ -656,6 +1039,7 @@ class LLMClient:
                 cached=True,
                 error=None,
                 tag=request.tag,
+                finish_reason=value.get("finish_reason") if isinstance(value.get("finish_reason"), str) else None,
             )
         except (KeyError, TypeError, ValueError):
             log.warning("llm cache: malformed entry %s; treating as a miss", self.cache.path(key))
@@ -680,20 +1064,39 @@ class LLMClient:
             if not name:
                 continue
             calls.append({"id": _get(tc, "id") or f"call_{i}", "name": str(name), "arguments": _parse_arguments(_get(fn, "arguments"))})
+        finish = _get(choices[0], "finish_reason")
         usage = _get(raw, "usage")
         pt = int(_get(usage, "prompt_tokens", 0) or 0) if usage is not None else 0
         ct = int(_get(usage, "completion_tokens", 0) or 0) if usage is not None else 0
-        return LLMResponse(content, calls, pt, ct, self._cost(raw), latency, False, None, request.tag)
+        return LLMResponse(content, calls, pt, ct, self._cost(raw), latency, False, None, request.tag,
+                           finish_reason=str(finish) if finish is not None else None)
+
+    def _in_process(self) -> bool:
+        provider = self.model.split("/", 1)[0]
+        return any(it.get("provider") == provider for it in _litellm().custom_provider_map)
+
+    def _priced(self) -> bool:
+        """litellm has a price for this model (an entry registered only for tool support has none)."""
+        litellm = _litellm()
+        for name in (self.model, self.model.split("/", 1)[-1]):
+            entry = litellm.model_cost.get(name)
+            if isinstance(entry, dict) and any("cost_per" in k and entry.get(k) is not None for k in entry):
+                return True
+        return False
 
     def _cost(self, raw: Any) -> float | None:
+        if self._in_process():  # served by a LocalModel in this process: free, and known to be
+            return 0.0
+        try:
+            if not self._priced():
+                return None
+        except Exception:  # noqa: BLE001 - unknown price
+            return None
         hidden = getattr(raw, "_hidden_params", None) or {}
         cost = hidden.get("response_cost") if isinstance(hidden, dict) else None
         if cost is None:
-            litellm = _litellm()
             try:
-                known = self.model in litellm.model_cost or self.model.split("/", 1)[-1] in litellm.model_cost
-                if known:
-                    cost = litellm.completion_cost(completion_response=raw, model=self.model)
+                cost = _litellm().completion_cost(completion_response=raw, model=self.model)
             except Exception:  # noqa: BLE001 - unknown price
                 cost = None
         return float(cost) if cost is not None else None
@@ -707,7 +1110,7 @@ class LLMClient:
             "temperature": self.temperature,
             "max_tokens": self.max_tokens,
             "timeout": self.timeout_s,
-            "num_retries": self.num_retries,
+            "num_retries": 0,  # retries are ours (_one): counted, logged once, breaker-aware
         }
         if request.tools:
             kw["tools"] = request.tools
@@ -717,62 +1120,157 @@ class LLMClient:
             kw["api_key"] = api_key
         return kw
 
+    # -- one round -------------------------------------------------------------------------------
     async def _round(self, reqs: list[LLMRequest]) -> list[LLMResponse]:
+        self.stats.calls += len(reqs)
+        keys = [cache_key(self._key_material(r)) for r in reqs]
+        first: dict[str, int] = {}
+        primary = [first.setdefault(k, i) if self.dedupe else i for i, k in enumerate(keys)]
         sem = asyncio.Semaphore(self.concurrency)
+        jobs = {i: _Job(reqs[i], keys[i]) for i in range(len(reqs)) if primary[i] == i}
         # Tasks are created in order and each reads the cache / reserves budget before its first
         # await, so with a budget the first requests of the round (in list order) get the calls.
-        tasks = [asyncio.ensure_future(self._one(r, sem)) for r in reqs]
-        results = await asyncio.gather(*tasks, return_exceptions=True)
+        tasks = {i: asyncio.ensure_future(self._one(job, sem)) for i, job in jobs.items()}
+        t_start = time.perf_counter()
+        try:
+            _, pending = await asyncio.wait(list(tasks.values()), timeout=self.round_timeout_s)
+        except asyncio.CancelledError:
+            for t in tasks.values():
+                t.cancel()
+            raise
+        if pending:
+            for i, t in tasks.items():
+                if t in pending:
+                    jobs[i].deadline = True
+                    t.cancel()
+            await asyncio.wait(pending, timeout=CANCEL_GRACE_S)
+        answers: dict[int, LLMResponse] = {}
+        for i, t in tasks.items():
+            job = jobs[i]
+            if job.result is not None:  # answered (maybe still writing its cache entry)
+                answers[i] = job.result
+            elif job.deadline:
+                answers[i] = self._deadline(job, time.perf_counter() - t_start)
+            elif t.cancelled():
+                answers[i] = self._fail("cancelled", job.request)
+            elif t.exception() is not None:  # a bug in this module; still never raise per request
+                answers[i] = self._fail(f"exception:{type(t.exception()).__name__}", job.request)
+            else:
+                answers[i] = t.result()
         out: list[LLMResponse] = []
-        for r, res in zip(reqs, results):
-            if isinstance(res, LLMResponse):
-                out.append(res)
-            elif isinstance(res, asyncio.CancelledError):
-                out.append(self._fail("cancelled", r))
-            else:  # a bug in this module; still never raise per request
-                out.append(self._fail(f"exception:{type(res).__name__}", r))
+        for i, r in enumerate(reqs):
+            j = primary[i]
+            if j == i:
+                out.append(answers[i])
+                continue
+            self.stats.deduplicated += 1
+            src = answers[j]
+            if not src.ok:
+                self._count_error(src.error or "error")
+            out.append(replace(src, tag=r.tag, tool_calls=copy.deepcopy(src.tool_calls)))
         return out
 
-    async def _one(self, request: LLMRequest, sem: asyncio.Semaphore) -> LLMResponse:
-        self.stats.calls += 1
-        key = cache_key(self._key_material(request))
+    def _deadline(self, job: _Job, elapsed: float) -> LLMResponse:
+        """A request still unanswered at the round deadline (its task was cancelled)."""
+        if job.sent:
+            self.stats.requests += 1  # it went out: the endpoint may have worked on it
+            self.stats.latency_s += max(time.perf_counter() - job.t0, 0.0)
+        else:
+            self._release(job)
+        where = "in flight" if job.sent else "queued, never sent"
+        return self._fail("deadline", job.request, elapsed,
+                          f"no answer within the {self.round_timeout_s:.1f} s round deadline ({where}; cancelled)")
+
+    async def _one(self, job: _Job, sem: asyncio.Semaphore) -> LLMResponse:
+        try:
+            return await self._one_inner(job, sem)
+        except asyncio.CancelledError:
+            if job.in_flight and job.deadline:  # the attempt was aborted: an endpoint failure
+                self._breaker_note("deadline", job)
+            job.in_flight = False
+            raise
+        finally:
+            if job.ticket == "probe":  # a probe that never reported: let the next request probe
+                self._breaker.record(None, "probe", None)
+                job.ticket = "pass"
+
+    async def _one_inner(self, job: _Job, sem: asyncio.Semaphore) -> LLMResponse:
+        request, key = job.request, job.key
         hit = self._from_cache(key, request)
-        if hit is not None:
+        if hit is not None:  # says nothing about the endpoint: no breaker / setup bookkeeping
+            job.result = hit
             return hit
         if self.cache_mode == "replay":
             return self._fail("replay_miss", request)
         if self.max_requests is not None and self._reserved >= self.max_requests:
             return self._fail("budget", request)
+        missing = self._missing_key()
+        if missing:
+            self.stats.client_errors += 1
+            self._note_setup("auth", missing)
+            return self._fail("auth", request, 0.0, missing)
         self._reserved += 1
-        self.stats.requests += 1
+        job.reserved = True
         self._register_tools()
         litellm = _litellm()
         api_key = self._api_key()
         kwargs = self._call_kwargs(request, api_key)
         async with sem:
-            t0 = time.perf_counter()
-            try:
-                raw = await asyncio.wait_for(litellm.acompletion(**kwargs), self.guard_s)
-                latency = time.perf_counter() - t0
-                resp = self._parse(raw, request, latency)
-            except asyncio.CancelledError:
-                raise
-            except asyncio.TimeoutError:
+            ticket = self._breaker.allow()
+            if ticket is None:
+                self._release(job)
+                return self._fail("circuit_open", request, 0.0,
+                                  f"circuit breaker open after {self._breaker.threshold} consecutive endpoint failures "
+                                  f"(last: {self._breaker.last}); no request made")
+            job.ticket, job.sent = ticket, True
+            job.t0 = t0 = time.perf_counter()
+            attempt = 0
+            while True:
+                job.in_flight = True
+                try:
+                    raw = await asyncio.wait_for(litellm.acompletion(**kwargs), self.attempt_guard_s)
+                    job.in_flight = False
+                    resp = self._parse(raw, request, time.perf_counter() - t0)
+                    cat, detail = None, None
+                except asyncio.CancelledError:
+                    raise
+                except asyncio.TimeoutError:
+                    job.in_flight = False
+                    cat, detail = "timeout", f"no answer within {self.timeout_s:.1f} s (+{GUARD_SLACK_S:.1f} s guard)"
+                except Exception as e:  # noqa: BLE001 - every failure becomes a category
+                    job.in_flight = False
+                    cat, detail = categorize_error(e), self._redact(f"{type(e).__name__}: {e}", api_key)
+                self._breaker_note(cat, job)
+                if cat is None:
+                    break
+                if attempt < self.num_retries and self._retryable(cat) and self._breaker.state == "closed":
+                    attempt += 1
+                    self._note_retry(cat, attempt, request)
+                    await asyncio.sleep(self._backoff_base(attempt) * (0.75 + 0.25 * self._rng.random()))
+                    continue
                 latency = time.perf_counter() - t0
                 self.stats.latency_s += latency
-                return self._fail("timeout", request, latency, f"no answer within the {self.guard_s:.1f} s guard")
-            except Exception as e:  # noqa: BLE001 - every failure becomes a category
-                latency = time.perf_counter() - t0
-                self.stats.latency_s += latency
-                return self._fail(categorize_error(e), request, latency, self._redact(f"{type(e).__name__}: {e}", api_key))
-        self.stats.latency_s += latency
+                self._settle(job, cat)
+                self._note_setup(cat, detail)
+                return self._fail(cat, request, latency, detail)
+        self.stats.latency_s += resp.latency_s
         self.stats.prompt_tokens += resp.prompt_tokens
         self.stats.completion_tokens += resp.completion_tokens
         if resp.cost is None:
             self.stats.cost_unknown += 1
         else:
             self.stats.cost += resp.cost
-        if self.cache is not None and self.cache_mode == "readwrite":
+        if resp.truncated:
+            self.stats.truncated += 1
+            if "truncated" not in self._warned:
+                self._warned.add("truncated")
+                log.warning("llm %s [%s]: the server cut the answer off (finish_reason=length: max_tokens=%s or the "
+                            "server's context reached); truncated answers are counted and never cached (logged once)",
+                            self.model, request.tag, self.max_tokens)
+        self._settle(job, None)
+        self._note_setup(None, None)
+        job.result = resp
+        if self.cache is not None and self.cache_mode == "readwrite" and not resp.truncated:
             value = {
                 "content": resp.content,
                 "tool_calls": resp.tool_calls,
@@ -781,6 +1279,7 @@ class LLMClient:
                 "cost": resp.cost,
                 "model": self.model,
                 "created": time.time(),
+                "finish_reason": resp.finish_reason,
             }
             await asyncio.to_thread(self.cache.put, key, value)
         return resp

@@ -22,6 +22,7 @@ import numpy as np
 
 from ldpd.sim.physics import (
     FASTER,
+    FOLLOW_UPS,
     IDLE,
     LANE_LEFT,
     LANE_RIGHT,
@@ -234,6 +235,8 @@ class SafetyChecker:
                  margin_cap: float = 60.0, follow_up: str = "idle") -> None:
         if int(n_step) < 1:
             raise ValueError(f"n_step={n_step!r}: must be >= 1")
+        if follow_up not in FOLLOW_UPS:
+            raise ValueError(f"follow_up={follow_up!r}: allowed values are {', '.join(FOLLOW_UPS)}")
         self.n_step = int(n_step)
         self.priority_cfg = PriorityConfig(weights=tuple(float(w) for w in weights),
                                            headway_time=headway_time,
@@ -251,6 +254,18 @@ class SafetyChecker:
 
     def reset_stats(self) -> None:
         self.stats = self._zero_stats()
+
+    def _record(self, calls: int, checks: int, predicted: int, unsafe: int, corrections: int,
+                unresolved: int, rollouts: int, seconds: float) -> None:
+        s = self.stats
+        s["calls"] += calls
+        s["checks"] += checks
+        s["predicted_collisions"] += predicted
+        s["unsafe"] += unsafe
+        s["corrections"] += corrections
+        s["unresolved"] += unresolved
+        s["rollouts"] += rollouts
+        s["time_s"] += seconds
 
     # ------------------------------------------------------------------ rollouts
     def _rollout(self, st: SimState, joint: np.ndarray):
@@ -346,15 +361,8 @@ class SafetyChecker:
             col_after[i] = not key[0]
             unresolved += int(not key[0])
         if record:
-            s = self.stats
-            s["calls"] += 1
-            s["checks"] += len(order)
-            s["predicted_collisions"] += int(pred_col.sum())
-            s["unsafe"] += unsafe_n
-            s["corrections"] += int(corrected.sum())
-            s["unresolved"] += unresolved
-            s["rollouts"] += n_roll
-            s["time_s"] += time.perf_counter() - t0
+            self._record(1, len(order), int(pred_col.sum()), unsafe_n, int(corrected.sum()),
+                         unresolved, n_roll, time.perf_counter() - t0)
         return SafetyResult(actions=joint, corrected=corrected, priority=pri,
                             min_margin=min_margin, predicted_collision=pred_col, order=order,
                             collision_after=col_after, proposed=proposed, candidates=cands)

@@ -1,6 +1,6 @@
 """The teacher agent (paper section IV-B): Observation Enhancer -> ReAct Planner -> Safety Checker.
 
-    teacher = Teacher({"model": "ldpd_expert/v1"})
+    teacher = Teacher({"model": "ldpd_expert/v1"})   # or Teacher.from_config(cfg.teacher, cfg.safety, cfg.seed)
     d = teacher.decide(env.scene())      # TeacherDecision
     env.step(np.where(d.valid, d.action, 1))
     wandb.log(teacher.stats_dict())
@@ -19,7 +19,7 @@
   the fallback);
 * ``fallback`` bool [A]: the planner gave no usable action (unparseable, unavailable action,
   timeout, HTTP error, budget, replay miss, max turns ...) and the Safety Checker's safe action
-  (``SafetyChecker.safe_action``; IDLE when ``safety_check`` is off) was used instead;
+  (``SafetyChecker.safe_action``; IDLE when ``safety.teacher`` is off) was used instead;
 * ``reasoning`` list[str] [A]: the model's reasoning (truncated), with the fallback / correction
   appended; "" for empty slots.
 
@@ -38,39 +38,45 @@ from typing import Any
 import numpy as np
 
 from ldpd.envs.scene import Scene
-from ldpd.teacher.enhancer import ACTIONS, Enhancer, EnhancerConfig
+from ldpd.schema import nested_config, plain
+from ldpd.teacher.enhancer import Enhancer, EnhancerConfig
+from ldpd.teacher.config import SafetyConfig, TeacherConfig, use_tools_value
+from ldpd.teacher.expert import ExpertConfig, register_expert
 from ldpd.teacher.llm import LLMClient
 from ldpd.teacher.planner import Planner, PlanResult
+from ldpd.teacher.safety_checker import SafetyChecker
+from ldpd.vocab import ACTIONS, IDLE
 
-__all__ = ["Teacher", "TeacherDecision", "DEFAULTS", "teacher_probs"]
+__all__ = ["Teacher", "TeacherDecision", "DEFAULTS", "make_safety_checker", "teacher_probs"]
 
 log = logging.getLogger(__name__)
 
-IDLE = 1
-N_ACTIONS = len(ACTIONS)
 
-DEFAULTS: dict[str, Any] = {
-    "model": "ldpd_expert/v1",
-    "api_base": None,
-    "api_key_env": None,
-    "timeout_s": 10.0,
-    "num_retries": 1,
-    "max_requests": None,
-    "cache_dir": None,
-    "cache_mode": "readwrite",
-    "max_turns": 4,
-    "use_tools": "auto",
-    "supports_tools": None,  # None: True for the in-process expert, else litellm's registry
-    "safety_check": True,
-    "n_step": 5,
-    "epsilon": 0.01,
-    "temperature": 0.0,
-    "max_tokens": 512,
-    "concurrency": 16,
-    "enhancer": {},  # EnhancerConfig fields
-    "expert": {},  # ExpertConfig fields (model ldpd_expert/...)
-    "safety": {},  # extra SafetyChecker keyword arguments (default seed 0)
-}
+#: The Teacher's keys and defaults: ``ldpd.teacher.config.TeacherConfig``'s fields (less ``kind``, which
+#: says whether a run has a teacher), derived from it; the Safety Checker's are ``SafetyConfig``'s.
+DEFAULTS: dict[str, Any] = {k: v for k, v in plain(TeacherConfig()).items() if k != "kind"}
+SAFETY_DEFAULTS: dict[str, Any] = plain(SafetyConfig())
+
+
+def safety_settings(safety: Any = None) -> dict:
+    """``SafetyConfig``'s values (a node, dataclass, dict of some of its keys, or None)."""
+    d = plain(safety)
+    unknown = sorted(set(d) - set(SAFETY_DEFAULTS))
+    if unknown:
+        raise ValueError(f"unknown safety config keys {unknown}; allowed: {', '.join(SAFETY_DEFAULTS)}")
+    return {**SAFETY_DEFAULTS, **d}
+
+
+def make_safety_checker(safety: Any = None, seed: int = 0) -> SafetyChecker:
+    """The Safety Checker of ``safety`` (``SafetyConfig``); its priority noise is seeded with
+    ``safety.seed``, or ``seed`` (the run's) where that is None."""
+    s = safety_settings(safety)
+    return SafetyChecker(n_step=int(s["n_step"]), weights=tuple(float(w) for w in s["weights"]),
+                         noise_std=float(s["noise_std"]), margin_threshold=s["margin_threshold"],
+                         seed=int(seed if s["seed"] is None else s["seed"]),
+                         headway_time=float(s["headway_time"]),
+                         headway_default=float(s["headway_default"]),
+                         margin_cap=float(s["margin_cap"]), follow_up=str(s["follow_up"]))
 
 
 @dataclass
@@ -108,22 +114,44 @@ def teacher_probs(action: np.ndarray, mask: np.ndarray, alive: np.ndarray, epsil
 
 
 class Teacher:
-    """See the module docstring; ``cfg`` is a plain dict over :data:`DEFAULTS`."""
+    """See the module docstring. ``cfg``: the teacher's settings (``TeacherConfig``, or a dict
+    of some of its keys over :data:`DEFAULTS`); ``safety``: the Safety Checker's
+    (``SafetyConfig`` or a dict of some of its keys; ``safety.teacher`` turns the checker on,
+    ``safety.n_step`` is also the planner tools' horizon); ``seed``: the run's, for the
+    checker's priority noise unless ``safety.seed`` is set."""
 
-    def __init__(self, cfg: dict | None = None, client: LLMClient | None = None) -> None:
-        unknown = sorted(set(cfg or {}) - set(DEFAULTS))
+    @classmethod
+    def from_config(cls, teacher_cfg: Any, safety_cfg: Any = None, seed: int = 0,
+                    client: LLMClient | None = None) -> "Teacher":
+        """The Teacher of a run's ``teacher`` node (DictConfig or ``TeacherConfig``) and its
+        ``safety`` node (None: ``SafetyConfig()``'s defaults)."""
+        cfg = plain(teacher_cfg)
+        cfg.pop("kind", None)
+        return cls(cfg, client=client, safety=safety_cfg, seed=seed)
+
+    def __init__(self, cfg: Any = None, client: LLMClient | None = None, safety: Any = None,
+                 seed: int = 0) -> None:
+        cfg = plain(cfg)
+        unknown = sorted(set(cfg) - set(DEFAULTS))
         if unknown:
-            raise ValueError(f"unknown teacher config keys {unknown}; allowed: {', '.join(DEFAULTS)}")
-        self.cfg = {**DEFAULTS, **(cfg or {})}
-        c = self.cfg
+            raise ValueError(f"unknown teacher config keys {unknown}; allowed: {', '.join(DEFAULTS)}"
+                             + ("; the Safety Checker's keys are in the safety config "
+                                f"({', '.join(SAFETY_DEFAULTS)})" if set(unknown) & {
+                                    "safety_check", "n_step", "safety"} else ""))
+        self.cfg = c = {**DEFAULTS, **cfg}
+        self.safety = s = safety_settings(safety)
         if not 0.0 <= float(c["epsilon"]) < 1.0:
             raise ValueError(f"epsilon={c['epsilon']!r}: must be in [0, 1)")
+        try:
+            enhancer_cfg = nested_config(c["enhancer"], EnhancerConfig)
+            expert_cfg = nested_config(c["expert"], ExpertConfig)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"teacher enhancer / expert config: {e}") from None
+        use_tools = use_tools_value(c["use_tools"])  # True | False | "auto"
         model = str(c["model"])
         supports_tools = c["supports_tools"]
         if model.split("/", 1)[0] == "ldpd_expert":
-            from ldpd.teacher.expert import register_expert
-
-            register_expert("ldpd_expert", c["expert"] or None)
+            register_expert("ldpd_expert", expert_cfg)
             if supports_tools is None:
                 supports_tools = True
         self.client = client or LLMClient(
@@ -134,21 +162,25 @@ class Teacher:
             num_retries=int(c["num_retries"]),
             max_requests=c["max_requests"],
             cache_dir=c["cache_dir"],
-            cache_mode=c["cache_mode"],
+            cache_mode=str(c["cache_mode"]),
             temperature=float(c["temperature"]),
             max_tokens=int(c["max_tokens"]),
             concurrency=int(c["concurrency"]),
             supports_tools=supports_tools,
+            round_timeout_s=c["round_timeout_s"],
+            breaker_failures=c["breaker_failures"],
+            breaker_cooldown_s=float(c["breaker_cooldown_s"]),
+            setup_failures=c["setup_failures"],
+            retry_backoff_s=float(c["retry_backoff_s"]),
+            dedupe=bool(c["dedupe"]),
         )
-        self.enhancer = Enhancer(EnhancerConfig(**c["enhancer"]) if c["enhancer"] else None)
-        self.planner = Planner(self.client, max_turns=int(c["max_turns"]), use_tools=c["use_tools"],
-                               enhancer=self.enhancer, n_step=int(c["n_step"]))
-        self.checker = None
-        if c["safety_check"]:
-            from ldpd.teacher.safety_checker import SafetyChecker
-
-            kw = {"seed": 0, **(c["safety"] or {})}  # seeded priority noise: reproducible runs
-            self.checker = SafetyChecker(n_step=int(c["n_step"]), **kw)
+        self.enhancer = Enhancer(enhancer_cfg)
+        self.planner = Planner(self.client, max_turns=int(c["max_turns"]), use_tools=use_tools,
+                               enhancer=self.enhancer, n_step=int(s["n_step"]),
+                               loose_parse=bool(c["loose_parse"]),
+                               tools_warn_after=int(c["tools_warn_after"]))
+        # seeded priority noise: reproducible runs
+        self.checker = make_safety_checker(s, seed) if s["teacher"] else None
         self.epsilon = float(c["epsilon"])
         self.counters: dict[str, float] = {"decisions": 0, "cav_decisions": 0, "fallbacks": 0, "corrections": 0,
                                            "tool_calls": 0, "turns": 0, "decide_s": 0.0, "planner_s": 0.0,
@@ -161,13 +193,26 @@ class Teacher:
 
     # ------------------------------------------------------------------------------------------
     def decide(self, scene: Scene) -> TeacherDecision:
+        return self.decide_many([scene])[0]
+
+    def decide_many(self, scenes: list[Scene]) -> list[TeacherDecision]:
+        """The decisions for several scenes (the envs of a batch): the planner asks about the
+        CAVs of all of them in one concurrent round per turn; the Safety Checker then corrects
+        each scene in order (the same noise stream as one ``decide`` after the other)."""
         t0 = time.perf_counter()
+        records = [self.enhancer.enhance(sc) for sc in scenes]
+        plans = self.planner.plan_many(scenes, records) if any(records) else [[] for _ in scenes]
+        self.counters["planner_s"] += time.perf_counter() - t0
+        out = [self._finish(sc, p) for sc, p in zip(scenes, plans)]
+        self.counters["decide_s"] += time.perf_counter() - t0
+        return out
+
+    def _finish(self, scene: Scene, plans: list[PlanResult]) -> TeacherDecision:
+        """One scene's decision from its plans: fallbacks, the Safety Checker, the probs."""
+        t1 = time.perf_counter()
         A = int(scene.agent_vehicle.shape[0])
         alive = scene.agent_vehicle >= 0
         mask = np.asarray(scene.action_mask, dtype=bool)
-        records = self.enhancer.enhance(scene)
-        plans = self.planner.plan(scene, records) if records else []
-        t1 = time.perf_counter()
         proposed = np.full(A, IDLE, dtype=np.int64)
         fallback = np.zeros(A, dtype=bool)
         reasoning = [""] * A
@@ -209,9 +254,7 @@ class Teacher:
         self.counters["cav_decisions"] += int(alive.sum())
         self.counters["fallbacks"] += int(fallback.sum())
         self.counters["corrections"] += int(corrected.sum())
-        self.counters["planner_s"] += t1 - t0
         self.counters["safety_s"] += t2 - t1
-        self.counters["decide_s"] += time.perf_counter() - t0
         return TeacherDecision(action=action, probs=probs, valid=valid, corrected=corrected, fallback=fallback,
                                reasoning=reasoning, plans=plans, proposed=np.where(alive, proposed, -1))
 
@@ -245,6 +288,9 @@ class Teacher:
         out[prefix + "fallback_rate"] = self.counters["fallbacks"] / n
         out[prefix + "correction_rate"] = self.counters["corrections"] / n
         out[prefix + "requests_per_decision"] = out.get(prefix + "calls", 0) / max(int(self.counters["decisions"]), 1)
+        # the planner's own counters (parse rules, tool answers) under planner/: its turns and
+        # tool_calls count per request, the teacher's above per decision
+        out.update(self.planner.stats_dict(prefix + "planner/"))
         stats = getattr(self.checker, "stats", None) if self.checker is not None else None
         if stats is not None and not isinstance(stats, dict):
             stats = getattr(stats, "__dict__", None)

@@ -49,6 +49,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ldpd.envs.scene import CAV, Scene
+from ldpd.sim import physics
 from ldpd.teacher.enhancer import (
     ACTIONS,
     LEVEL_TEXT,
@@ -299,10 +300,6 @@ def predict_state(scene: "Scene | ToolContext", vehicle_id: int, action: str | i
     n = ctx.n_step if n_steps is None else int(n_steps)
     if not 1 <= n <= 50:
         return {"tool": "predict_state", "error": f"n_steps must be in 1..50, got {n}"}
-    try:
-        from ldpd.sim import physics
-    except ImportError as e:  # the physics module is optional at import time
-        return {"tool": "predict_state", "error": f"prediction unavailable ({type(e).__name__}: {e})"}
     sc = ctx.scene
     slot = ctx.slot_of(row)
     actions = np.full(len(sc.agent_vehicle), IDLE, dtype=np.int64)

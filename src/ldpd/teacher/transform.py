@@ -1,7 +1,8 @@
 """The teacher as a TorchRL transform, and the policy side of teaching.
 
-``TeacherTransform`` sits on the env: on every reset and step where teaching is on it asks the
-teacher about the new state and writes
+``TeacherTransform`` sits on the env (``ldpd.environment.make_env`` puts it there): on every
+reset and step where teaching is on it asks the teacher about the new state of each env of the
+batch and writes (``ldpd.vocab.TEACHER_KEYS``)
 
     ("agents", "teacher_action")     int64 [A]   (-1 where no advice)
     ("agents", "teacher_probs")      float [A, 5] (masked, renormalised, epsilon floor)
@@ -10,19 +11,18 @@ teacher about the new state and writes
 
 so the next policy call (and the batch the students learn from) carries it. When teaching is
 off it writes the neutral values without calling anything: no LLM request after the teaching
-phase.
+phase. The teacher's reasoning text (for the MCAP recorder) is not tensor data: it is kept per
+env and read through ``TeacherTransform.reasoning(b)``, the one channel to the recorder.
+
+The scenes come from the backend env's per-env interface (``scenes(envs)``), so the transform
+is the same on every backend; a partial reset asks the teacher about the reset envs alone.
 
 ``TeacherExecutor`` wraps the student actor for the collector. While teaching, with
-``teacher.execute=teacher`` (the default: the paper's teacher demonstrations fill the buffer)
-the teacher's action is the one executed and stored, its log-probability re-evaluated under the
-student; with ``execute=student`` the student acts and the teacher's distribution only enters
-the KL term. With ``safety_check=true`` the students' own actions go through the Safety Checker
-too (the paper lets students use the teacher's tools while exploring).
-
-The teacher needs the full scene, so it runs where the envs are: in-process (one env, or a
-``SerialEnv`` of several, which ``attach_teacher`` makes instead of a ``ParallelEnv``, or the
-batched backend's one ``BatchedMergeEnv``, whose env ``b`` it reads through
-``BatchedEnvView(env, b)``).
+``execute="teacher"`` (the paper's teacher demonstrations fill the buffer) the teacher's action
+is the one executed and stored, its log-probability re-evaluated under the student; with
+``execute="student"`` the student acts and the teacher's distribution only enters the KL term.
+With a ``shield`` (a ``SafetyChecker``) the students' own actions go through it too (the paper
+lets students use the teacher's tools while exploring).
 """
 
 from __future__ import annotations
@@ -31,77 +31,30 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Categorical, Unbounded
-from torchrl.envs import Transform, TransformedEnv
+from torchrl.envs import Transform
 
-N_ACTIONS = 5
-KEYS = {
-    "action": ("agents", "teacher_action"),
-    "probs": ("agents", "teacher_probs"),
-    "valid": ("agents", "teacher_valid"),
-    "corrected": ("agents", "teacher_corrected"),
-}
+from ldpd.schema import plain
+from ldpd.teacher.expert import PROVIDER as EXPERT_PROVIDER
+from ldpd.teacher.teacher import Teacher
+from ldpd.teacher.vectorised import VectorisedTeacher
+from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ALIVE, N_ACTIONS, TEACHER_ACTION, TEACHER_KEYS,
+                        TEACHER_VALID)
 
-
-class BatchedEnvView:
-    """Env ``index`` of a batched env (``ldpd.sim.batched.BatchedMergeEnv``) as the teacher and
-    the recorder see a single env: ``scene()`` and a settable ``teacher_reasoning``."""
-
-    __slots__ = ("env", "index", "teacher_reasoning")
-
-    def __init__(self, env, index: int):
-        self.env, self.index = env, int(index)
-        self.teacher_reasoning = None
-
-    def scene(self):
-        return self.env.scene(self.index)
-
-    def __repr__(self) -> str:
-        return f"BatchedEnvView({type(self.env).__name__}, {self.index})"
-
-
-def unwrap_env(env):
-    """The env under any TransformedEnv layers."""
-    while isinstance(env, TransformedEnv):
-        env = env.base_env
-    return env
-
-
-def batched_views(env) -> list[BatchedEnvView]:
-    """One view per batch index of a ``BatchedMergeEnv`` (possibly under transforms), cached on
-    the env: the teacher transform, the executor and the recorder share the same objects."""
-    base = unwrap_env(env)
-    views = base.__dict__.get("_ldpd_env_views")
-    if views is None or len(views) != base.batch_size[0]:
-        views = [BatchedEnvView(base, b) for b in range(base.batch_size[0])]
-        base.__dict__["_ldpd_env_views"] = views
-    return views
-
-
-def _sub_envs(env) -> list:
-    """The per-env objects under env, in batch order: MergeTorchEnvs (unwrapping transforms and
-    a SerialEnv; a SerialEnv's getattr forwards to its workers, so check for it first), or one
-    ``BatchedEnvView`` per batch index of a ``BatchedMergeEnv``. Each has ``scene()`` and a
-    settable ``teacher_reasoning`` (read by the recorder)."""
-    from ldpd.envs.torchrl_env import MergeTorchEnv
-    from ldpd.sim.batched import BatchedMergeEnv
-
-    base = unwrap_env(env)
-    if isinstance(base, MergeTorchEnv):
-        return [base]
-    if isinstance(base, BatchedMergeEnv):
-        return batched_views(base)
-    envs = base.__dict__.get("_envs")
-    if envs is None:
-        raise TypeError(f"the teacher needs in-process ldpd envs, got {type(base).__name__}")
-    return [unwrap_env(e) for e in envs]
+EXECUTE = ("teacher", "student")
 
 
 class TeacherTransform(Transform):
     def __init__(self, teacher, n_agents: int):
-        super().__init__(in_keys=[], out_keys=list(KEYS.values()))
+        super().__init__(in_keys=[], out_keys=list(TEACHER_KEYS.values()))
         self.teacher = teacher
         self.n_agents = n_agents
         self.active = True
+        self._last: dict | None = None
+        self._reasoning: list = []
+
+    def reasoning(self, b: int) -> list[str] | None:
+        """The teacher's text for env ``b``'s present state (None: no advice)."""
+        return self._reasoning[b] if b < len(self._reasoning) else None
 
     def _neutral(self, batch) -> dict:
         A = self.n_agents
@@ -114,28 +67,31 @@ class TeacherTransform(Transform):
         """Advice for the envs in ``only`` (all by default); the others keep the advice they
         had, so a partial reset of a batch asks the teacher about the reset envs alone."""
         batch = td.batch_size
-        last = getattr(self, "_last", None)
+        last = self._last
         out = ({k: v.clone() for k, v in last.items()}
                if last is not None and last["valid"].shape[:-1] == batch else self._neutral(batch))
         A = self.n_agents
         flat = {k: v.view(-1, A, *v.shape[len(batch) + 1:]) for k, v in out.items()}
-        envs = _sub_envs(self.parent)
-        for i in range(len(envs)) if only is None else only:
-            e = envs[i]
-            e.teacher_reasoning = None  # read by the recorder of that env
-            neutral = self._neutral(())
+        n = flat["valid"].shape[0]
+        if len(self._reasoning) != n:
+            self._reasoning = [None] * n
+        envs = list(range(n)) if only is None else list(only)
+        neutral = self._neutral(())
+        for i in envs:
+            self._reasoning[i] = None
             for k in flat:
                 flat[k][i] = neutral[k]
-            if self.active:
-                d = self.teacher.decide(e.scene())
-                e.teacher_reasoning = list(d.reasoning)
+        if self.active and envs:
+            scenes = self.parent.base_env.scenes(envs)
+            for i, d in zip(envs, self.teacher.decide_many(scenes)):
+                self._reasoning[i] = list(d.reasoning)
                 flat["action"][i] = torch.as_tensor(d.action, dtype=torch.int64)
                 flat["probs"][i] = torch.as_tensor(d.probs, dtype=torch.float32)
                 flat["valid"][i] = torch.as_tensor(d.valid, dtype=torch.bool)
                 flat["corrected"][i] = torch.as_tensor(d.corrected, dtype=torch.bool)
         self._last = out
         for k, v in out.items():
-            td.set(KEYS[k], v)
+            td.set(TEACHER_KEYS[k], v.to(td.device) if td.device is not None else v)
         return td
 
     def _reset(self, tensordict, tensordict_reset):
@@ -150,99 +106,75 @@ class TeacherTransform(Transform):
     def transform_observation_spec(self, observation_spec):
         agents = observation_spec["agents"]
         A = self.n_agents
-        agents[KEYS["action"][1]] = Unbounded(shape=(*agents.shape[:-1], A), dtype=torch.int64)
-        agents[KEYS["probs"][1]] = Unbounded(shape=(*agents.shape[:-1], A, N_ACTIONS),
-                                             dtype=torch.float32)
+        lead = (*agents.shape[:-1], A)
+        dev = observation_spec.device
+        agents[TEACHER_KEYS["action"][1]] = Unbounded(shape=lead, dtype=torch.int64, device=dev)
+        agents[TEACHER_KEYS["probs"][1]] = Unbounded(shape=(*lead, N_ACTIONS),
+                                                     dtype=torch.float32, device=dev)
         for k in ("valid", "corrected"):
-            agents[KEYS[k][1]] = Categorical(n=2, shape=(*agents.shape[:-1], A), dtype=torch.bool)
+            agents[TEACHER_KEYS[k][1]] = Categorical(n=2, shape=lead, dtype=torch.bool,
+                                                     device=dev)
         return observation_spec
 
-
-# Keys of the experiment's teacher config that belong to the training schedule, not to the
-# Teacher itself.
-SCHEDULE_KEYS = ("kind", "episodes", "lambda0", "execute", "update_epochs", "update_minibatches")
-
-
-def make_teacher(teacher_cfg):
-    from omegaconf import DictConfig, OmegaConf
-
-    from .teacher import Teacher
-
-    cfg = OmegaConf.to_container(teacher_cfg, resolve=True) if isinstance(
-        teacher_cfg, DictConfig) else dict(teacher_cfg)
-    return Teacher({k: v for k, v in cfg.items() if k not in SCHEDULE_KEYS})
-
-
-def attach_teacher(env, teacher_cfg) -> TransformedEnv:
-    """Wrap ``env`` (a MergeTorchEnv, a SerialEnv of them, or a BatchedMergeEnv, each possibly
-    under transforms) with the teacher transform. A ParallelEnv is remade as a SerialEnv; a
-    batched env is in-process already and kept as it is."""
-    from torchrl.envs import ParallelEnv, SerialEnv
-
-    if isinstance(env, ParallelEnv):
-        # The teacher needs each env's full scene: keep the envs in this process.
-        n = env.num_workers
-        create = env.create_env_fn[0] if isinstance(env.create_env_fn, list) else env.create_env_fn
-        env.close()
-        env = SerialEnv(n, create)
-    n_agents = env.observation_spec["agents", "alive"].shape[-1]
-    return TransformedEnv(env, TeacherTransform(make_teacher(teacher_cfg), n_agents))
-
-
-def teacher_transform(env) -> TeacherTransform | None:
-    from torchrl.envs import Compose
-
-    if not isinstance(env, TransformedEnv):
-        return None
-    t = env.transform
-    for cand in (t if isinstance(t, Compose) else [t]):
-        if isinstance(cand, TeacherTransform):
-            return cand
-    return None
-
-
-def collect_stats(env) -> dict:
-    t = teacher_transform(env)
-    return t.teacher.stats_dict() if t is not None else {}
+    def stats(self) -> dict:
+        return self.teacher.stats_dict()
 
 
 class TeacherExecutor(TensorDictModuleBase):
-    """The collector's policy while a teacher exists (see the module docstring)."""
+    """The collector's policy while a teacher or a shield exists (see the module docstring).
 
-    def __init__(self, actor, teacher_cfg, env, safety_check: bool = False, n_step: int = 5):
+    ``env`` is the backend env (its ``scenes()`` feed the shield); ``advice`` the env's
+    ``TeacherTransform`` (or None)."""
+
+    def __init__(self, actor, env, advice: TeacherTransform | None = None,
+                 execute: str = "teacher", shield=None):
         super().__init__()
+        if execute not in EXECUTE:
+            raise ValueError(f"execute={execute!r}: allowed values are {', '.join(EXECUTE)}")
         self.actor = actor
-        self.execute = teacher_cfg.execute
-        self.transform = teacher_transform(env)
+        self.execute = execute
+        self.advice = advice
         self.env = env
-        self.checker = None
-        if safety_check:
-            from .safety_checker import SafetyChecker
-
-            self.checker = SafetyChecker(n_step=n_step)
+        self.checker = shield
         self.in_keys = list(actor.in_keys)
         self.out_keys = list(actor.out_keys)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         td = self.actor(td)
-        teaching = self.transform is not None and self.transform.active
+        teaching = self.advice is not None and self.advice.active
         replace = None
-        if teaching and self.execute == "teacher" and KEYS["valid"] in td.keys(True):
-            valid = td.get(KEYS["valid"]) & td.get(("agents", "alive"))
-            replace = torch.where(valid, td.get(KEYS["action"]), td.get(("agents", "action")))
+        if teaching and self.execute == "teacher" and TEACHER_VALID in td.keys(True):
+            valid = td.get(TEACHER_VALID) & td.get(ALIVE)
+            replace = torch.where(valid, td.get(TEACHER_ACTION), td.get(ACTION))
         elif self.checker is not None:
             replace = self._shield(td)
         if replace is not None:
-            td.set(("agents", "action"), replace)
+            td.set(ACTION, replace)
             with torch.no_grad():
-                td.set(("agents", "action_log_prob"),
-                       self.actor.get_dist(td.clone(False)).log_prob(replace))
+                td.set(ACTION_LOG_PROB, self.actor.get_dist(td.clone(False)).log_prob(replace))
         return td
 
     def _shield(self, td: TensorDictBase) -> torch.Tensor:
-        actions = td.get(("agents", "action"))
+        actions = td.get(ACTION)
         flat = actions.reshape(-1, actions.shape[-1]).cpu().clone()
-        for i, sub in enumerate(_sub_envs(self.env)):  # one per env of the batch
-            res = self.checker.check(sub.scene(), flat[i].numpy())
+        for i, scene in enumerate(self.env.scenes()):  # one per env of the batch
+            res = self.checker.check(scene, flat[i].numpy())
             flat[i] = torch.as_tensor(res.actions, dtype=torch.int64)
         return flat.reshape(actions.shape).to(actions.device)
+
+
+def make_teacher(teacher_cfg, safety_cfg=None, seed: int = 0):
+    """The run's teacher from its ``teacher`` and ``safety`` nodes: the offline expert on arrays
+    (``VectorisedTeacher``: the same decisions as its ReAct loop, tested) unless
+    ``teacher.engine=react`` asks for the ReAct loop through litellm, which any other model uses."""
+    settings = plain(teacher_cfg)
+    engine = str(settings.pop("engine", "auto"))
+    expert = str(settings.get("model", "")).split("/", 1)[0] == EXPERT_PROVIDER
+    if engine == "vectorised" and not expert:
+        raise ValueError(f"teacher.engine=vectorised with teacher.model={settings.get('model')}: "
+                         f"only the offline expert ({EXPERT_PROVIDER}/v1) is vectorised; use "
+                         "teacher.engine=react (or auto) for an LLM")
+    if expert and engine in ("auto", "vectorised"):
+        settings.pop("kind", None)
+        return VectorisedTeacher(settings, safety=safety_cfg, seed=seed)
+    return Teacher.from_config(teacher_cfg, safety_cfg, seed)

@@ -9,20 +9,18 @@ from __future__ import annotations
 import time
 
 import torch
-from omegaconf import OmegaConf
 
-from ldpd.bench import section
+from torchrl.collectors import Collector
+
+from ldpd.environment import make_env
+from ldpd.students.algorithms import make_algorithm
+from ldpd.students.networks import make_actor, make_critic
+
+from . import section
 
 
 @section("train")
 def bench_train(args) -> None:
-    from torchrl.collectors import Collector
-
-    from ldpd.config import AlgoConfig
-    from ldpd.envs import make_env
-    from ldpd.students.algorithms import ALGORITHMS
-    from ldpd.students.networks import make_actor, make_critic
-
     torch.set_num_threads(1)
     frames = max(300, args.steps)
     def run(algo_name: str | None) -> float:
@@ -31,9 +29,7 @@ def bench_train(args) -> None:
         critic = make_critic((8, 8), (5, 7), [128, 128])
         algo = None
         if algo_name:
-            cfg = OmegaConf.structured(AlgoConfig(name=algo_name))
-            cfg.epochs = 4 if algo_name == "mappo" else 1
-            algo = ALGORITHMS[algo_name](cfg, actor, critic)
+            algo = make_algorithm(algo_name, actor, critic)
         collector = Collector(make_env(1, "easy", seed=0), actor, frames_per_batch=100,
                               total_frames=frames + 200, auto_register_policy_transforms=False)
         n, t0 = 0, time.perf_counter()

@@ -1,4 +1,4 @@
-"""Measure the recorder's cost: ``python -m ldpd.record.bench [--cav 8 --hv 8 --steps 100 ...]``.
+"""Measure the recorder's cost: ``python -m ldpd.bench.record [--cav 8 --hv 8 --steps 100 ...]``.
 
 Synthetic frames in the env's format (docs/record.md), nothing of the simulator. Prints the
 microseconds per logged step (wall and CPU: log_step only; ``us_per_step_all`` includes
@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .recorder import RunRecorder
+from ldpd.record.recorder import RunRecorder
 
 
 def synthetic_road() -> dict:
@@ -106,7 +106,7 @@ def measure(n_cav=8, n_hv=8, steps=100, episodes=5, teacher=True, compression="z
 
 
 def main(argv=None) -> None:
-    p = argparse.ArgumentParser(prog="python -m ldpd.record.bench", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m ldpd.bench.record", description=__doc__)
     p.add_argument("--cav", type=int, default=8)
     p.add_argument("--hv", type=int, default=8)
     p.add_argument("--steps", type=int, default=100)

@@ -1,26 +1,19 @@
-"""`make bench`: speed figures, each next to its baseline measured in the same process.
-
-    python -m ldpd.bench [--section env,train,...] [--seconds S]
-
-Sections register themselves in SECTIONS; each prints its own table.
-"""
+"""`make bench` sections "env" and "record": the highway backend's env and the MCAP recorder."""
 
 from __future__ import annotations
 
-import argparse
-import os
+import shutil
+import tempfile
 import time
 
 import numpy as np
+import torch
 
-SECTIONS: dict = {}
+from ldpd.envs.merge import MergeEnv
+from ldpd.environment import make_env
+from ldpd.vocab import ACTION, ALIVE, IDLE
 
-
-def section(name):
-    def deco(fn):
-        SECTIONS[name] = fn
-        return fn
-    return deco
+from . import section
 
 
 def _random_valid(rng, mask):
@@ -29,8 +22,6 @@ def _random_valid(rng, mask):
 
 def gym_steps_per_s(config: dict, steps: int, seed: int = 0) -> float:
     """Decision steps/s of the gymnasium env with random valid actions (resets included)."""
-    from ldpd.envs.merge import MergeEnv
-
     env = MergeEnv(config=config)
     rng = np.random.default_rng(seed)
     _, info = env.reset(seed=seed)
@@ -61,8 +52,6 @@ def bench_env(args) -> None:
     print(f"{'    (numpy obs, stock Road)':<52}{obs_only:>12.1f}")
     print(f"{'ratio (a)/(b)':<52}{fast / stock:>12.2f}")
 
-    from ldpd.envs import make_env
-
     for workers in (1, 2):
         env = make_env(2, "hard", num_envs=workers, seed=0, terminate_on="never")
         env.rollout(5, break_when_any_done=False)  # warm-up (worker start)
@@ -75,44 +64,14 @@ def bench_env(args) -> None:
         env.close()
 
 
-def main(argv=None) -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    import importlib
-
-    # Under `python -m` this file is __main__; sections register in the importable module.
-    registry = importlib.import_module("ldpd.bench")
-    for mod in ("ldpd.students.bench", "ldpd.sim.bench"):
-        importlib.import_module(mod)
-    SECTIONS = registry.SECTIONS  # noqa: N806
-    p = argparse.ArgumentParser(prog="ldpd.bench")
-    p.add_argument("--section", default=",".join(SECTIONS),
-                   help=f"comma-separated, of: {', '.join(SECTIONS)}")
-    p.add_argument("--steps", type=int, default=1500, help="decision steps per measurement")
-    args = p.parse_args(argv)
-    for name in args.section.split(","):
-        if name not in SECTIONS:
-            p.error(f"unknown section {name!r}; allowed: {', '.join(SECTIONS)}")
-        SECTIONS[name](args)
-        print()
-
-
-if __name__ == "__main__":
-    main()
 
 
 @section("record")
 def bench_record(args) -> None:
     """Cost of MCAP recording inside the env: off, the default (every 100th training episode)
     and every episode, on the same seeded rollouts."""
-    import shutil
-    import tempfile
-
-    import torch
-
-    from ldpd.envs import make_env
-
     def idle(td):  # the same actions in every variant, so the same episodes
-        td.set(("agents", "action"), torch.ones_like(td.get(("agents", "alive")), dtype=torch.int64))
+        td.set(ACTION, torch.full_like(td.get(ALIVE), IDLE, dtype=torch.int64))
         return td
 
     def run(every: int) -> float:

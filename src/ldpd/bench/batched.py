@@ -12,7 +12,11 @@ import time
 import numpy as np
 import torch
 
-from ldpd.bench import gym_steps_per_s, section
+from ldpd.sim.batched import BatchedMergeEnv
+from ldpd.sim.workers import WorkerBatchedEnv
+
+from . import section
+from .env import gym_steps_per_s
 
 
 def random_valid(rng: np.random.Generator, mask: np.ndarray) -> np.ndarray:
@@ -24,10 +28,7 @@ def random_valid(rng: np.random.Generator, mask: np.ndarray) -> np.ndarray:
 def batched_steps_per_s(config: dict, num_envs: int, steps: int, seed: int = 0,
                         array_backend: str = "auto", device: str = "cpu", pet: bool = True,
                         torchrl: bool = False, workers: int = 1) -> float:
-    from ldpd.sim.batched import BatchedMergeEnv
-
     if workers > 1:  # ldpd.sim.workers: TorchRL interface only
-        from ldpd.sim.workers import WorkerBatchedEnv
 
         env = WorkerBatchedEnv(config, num_envs=num_envs, workers=workers, seed=seed, pet=pet)
         torchrl = True

@@ -1,0 +1,71 @@
+"""The reward (paper eq. 2), defined once on arrays for both backends.
+
+Every function takes the array namespace ``xp`` first: the ``numpy`` module, or the torch
+namespace of ``ldpd.sim.xp`` (numpy's names over tensors), so the highway backend
+(``MergeEnv``, numpy arrays of its CAVs, highway-env computing the physics) and the batched
+backend (``[B, A]`` arrays or tensors) evaluate the same expressions.
+
+    r = w_c r_c + w_s r_s + w_h r_h + w_m r_m
+    r_c = -1 when crashed, r_s = clip((v - 10) / 20, 0, 1),
+    r_h = min(0, log(d / (1.2 v))) for v > 0 (else 0), d: gap to the leader in the lane,
+    r_m = -exp(-(x - merge_end)^2 / (10 L)) on the merge lane (L: its length).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .road import RoadSpec
+
+
+def leader_gap(xp, ego_x, ego_lane, x, lane, present, default: float):
+    """Gap (m, centre to centre) from each ego ``[..., A]`` to the nearest vehicle ahead in
+    its lane among ``[..., N]`` (``present`` ones), ``default`` when there is none."""
+    ahead = (present[..., None, :] & (lane[..., None, :] == ego_lane[..., :, None])
+             & (x[..., None, :] > ego_x[..., :, None]))
+    gap = xp.where(ahead, x[..., None, :] - ego_x[..., :, None], np.inf)
+    return xp.minimum(xp.amin(gap, axis=-1), float(default))
+
+
+def reward_arrays(xp, *, crashed, speed, headway, on_merge_lane, x, merge_end: float,
+                  merge_length: float, speed_range=(10.0, 30.0), headway_time: float = 1.2,
+                  weights=(200.0, 1.0, 4.0, 4.0)) -> dict:
+    """Eq. 2 element-wise: the terms ``collision``, ``speed``, ``headway``, ``merge`` and
+    ``total`` (float64 arrays of the inputs' shape)."""
+    lo, hi = speed_range
+    r_c = xp.where(crashed, -1.0, 0.0)
+    r_s = xp.clip((speed - lo) / (hi - lo), 0.0, 1.0)
+    vpos = speed > 0
+    r_h = xp.where(vpos, xp.minimum(0.0, xp.log(headway / (headway_time
+                                                           * xp.where(vpos, speed, 1.0)))), 0.0)
+    r_m = xp.where(on_merge_lane, -xp.exp(-((x - merge_end) ** 2) / (10.0 * merge_length)), 0.0)
+    w_c, w_s, w_h, w_m = weights
+    total = w_c * r_c + w_s * r_s + w_h * r_h + w_m * r_m
+    return {"collision": r_c, "speed": r_s, "headway": r_h, "merge": r_m, "total": total}
+
+
+def agent_rewards(xp, cfg: dict, road: RoadSpec, *, ego_x, ego_lane, ego_speed, ego_crashed,
+                  merge_lane, x, lane, present, acting=None):
+    """Each CAV's eq. 2 reward ``[..., A]`` (0 where not ``acting``), from the config's weights:
+    egos ``[..., A]`` (x, lane code, speed, crashed), every vehicle ``[..., N]`` (x, lane code,
+    present) for the headway, ``merge_lane`` the merge lane's code."""
+    hd = leader_gap(xp, ego_x, ego_lane, x, lane, present, cfg["headway_default"])
+    total = reward_arrays(
+        xp, crashed=ego_crashed, speed=ego_speed, headway=hd, on_merge_lane=ego_lane == merge_lane,
+        x=ego_x, merge_end=road.merge_end, merge_length=road.merge_end - road.merge_start,
+        speed_range=tuple(cfg["speed_reward_range"]), headway_time=cfg["headway_time"],
+        weights=(cfg["collision_weight"], cfg["speed_weight"], cfg["headway_weight"],
+                 cfg["merge_weight"]))["total"]
+    return total if acting is None else xp.where(acting, total, 0.0)
+
+
+def reward_terms(*, crashed: bool, speed: float, headway: float, on_merge_lane: bool, x: float,
+                 merge_end: float, merge_length: float, speed_range=(10.0, 30.0),
+                 headway_time: float = 1.2, weights=(200.0, 1.0, 4.0, 4.0)) -> dict:
+    """Eq. 2 for one CAV, as python floats (:func:`reward_arrays` on scalars)."""
+    r = reward_arrays(np, crashed=np.asarray(bool(crashed)), speed=np.asarray(float(speed)),
+                      headway=np.asarray(float(headway)),
+                      on_merge_lane=np.asarray(bool(on_merge_lane)), x=np.asarray(float(x)),
+                      merge_end=merge_end, merge_length=merge_length, speed_range=speed_range,
+                      headway_time=headway_time, weights=weights)
+    return {k: float(v) for k, v in r.items()}

@@ -1,0 +1,135 @@
+"""The teacher's config schemas: its own settings, the teaching schedule, the Safety Checker.
+
+``teacher.*`` is ``TeacherConfig`` (model, LLM client, planner, and the Observation Enhancer's
+and the expert model's parameters, read from their frozen dataclasses), ``teaching.*`` is
+``TeachingConfig`` (how long and how the students are taught) and ``safety.*`` is
+``SafetyConfig`` (the one Safety Checker config, for the teacher's checker and the students'
+shield). Choices are Enums, so Hydra names the allowed values of a bad one.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from enum import StrEnum
+from typing import Any, List, Optional, Union
+
+from ldpd.schema import ExperimentConfigError, settable
+
+from .enhancer import EnhancerConfig
+from .expert import ExpertConfig
+
+
+class TeacherKind(StrEnum):
+    none = "none"
+    expert = "expert"  # the offline ReAct planner model ldpd_expert/v1
+    llm = "llm"  # any litellm model
+
+
+class CacheMode(StrEnum):  # ldpd.teacher.llm.CACHE_MODES
+    readwrite = "readwrite"
+    read = "read"
+    replay = "replay"
+    off = "off"
+
+
+class Engine(StrEnum):
+    auto = "auto"  # vectorised for the offline expert (ldpd_expert/...), react for an LLM
+    vectorised = "vectorised"  # the expert's decision on arrays, all envs at once (no requests)
+    react = "react"  # the ReAct loop through litellm (what a real LLM uses; the expert too)
+
+
+class Execute(StrEnum):
+    teacher = "teacher"  # the teacher's action drives the env (its demonstrations fill the buffer)
+    student = "student"  # the student acts; the teacher only enters the KL term
+
+
+class FollowUp(StrEnum):  # ldpd.sim.physics.FOLLOW_UPS
+    idle = "idle"
+    repeat = "repeat"
+
+
+USE_TOOLS = ("auto", "true", "false")
+
+
+#: teacher.enhancer.*: the Observation Enhancer's parameters (``ldpd.teacher.enhancer``)
+EnhancerSettings = settable(EnhancerConfig, "EnhancerSettings")
+#: teacher.expert.*: the in-process expert planner model's parameters (``ldpd.teacher.expert``)
+ExpertSettings = settable(ExpertConfig, "ExpertSettings")
+
+
+@dataclass
+class TeacherConfig:
+    """The teacher's own settings (``ldpd.teacher.teacher.Teacher.from_config``)."""
+
+    kind: TeacherKind = TeacherKind.none
+    model: str = "ldpd_expert/v1"
+    # how the expert decides: vectorised (the same decisions, no chat round trips) or react
+    engine: Engine = Engine.auto
+    # the LLM client (ldpd.teacher.llm.LLMClient)
+    api_base: Optional[str] = None
+    api_key_env: Optional[str] = None  # the variable holding the key (never the key itself)
+    timeout_s: float = 10.0
+    num_retries: int = 1
+    max_requests: Optional[int] = None  # a budget of real calls; None: unlimited
+    cache_dir: Optional[str] = None
+    cache_mode: CacheMode = CacheMode.readwrite
+    temperature: float = 0.0
+    max_tokens: int = 512
+    concurrency: int = 16
+    supports_tools: Optional[bool] = None  # None: True for the in-process expert, else litellm's
+    round_timeout_s: Optional[float] = None  # a round's deadline: stragglers fall back (deadline)
+    breaker_failures: Optional[int] = 5  # consecutive endpoint failures that open the breaker
+    breaker_cooldown_s: float = 30.0  # how long an open breaker answers circuit_open
+    setup_failures: Optional[int] = 3  # identical setup errors that stop the run (LLMSetupError)
+    retry_backoff_s: float = 0.25
+    dedupe: bool = True  # identical prompts within a round are sent once
+    # the ReAct planner
+    max_turns: int = 4
+    use_tools: Union[bool, str] = "auto"  # true | false | auto (USE_TOOLS)
+    loose_parse: bool = False  # accept an action only mentioned in free text (no Final Answer:)
+    tools_warn_after: int = 20  # warn once when this many tool requests got no tool call
+    # the distillation target: 1 - epsilon (k - 1) on the teacher's action, epsilon elsewhere
+    epsilon: float = 0.01
+    enhancer: EnhancerSettings = field(default_factory=EnhancerSettings)  # type: ignore[valid-type]
+    expert: ExpertSettings = field(default_factory=ExpertSettings)  # type: ignore[valid-type]
+
+
+@dataclass
+class TeachingConfig:
+    """The teaching schedule: how long the teacher teaches, and how the students learn from it."""
+
+    episodes: int = 2000  # the teaching phase (paper: the first 2 000 of 20 000)
+    lambda0: float = 10.0  # the KL weight at episode 0, decaying linearly to 0 at `episodes`
+    execute: Execute = Execute.teacher  # whose action drives the env while teaching
+    # Gradient steps per batch while teaching (epochs x minibatches). The paper's Algorithm 2
+    # updates the students inside the time-step loop of the teaching phase; one update per
+    # 100-step batch is far too few to imitate the teacher before the first evaluations.
+    update_epochs: int = 4
+    update_minibatches: int = 4
+
+
+@dataclass
+class SafetyConfig:
+    """The Safety Checker (``ldpd.teacher.safety_checker.SafetyChecker``): where it runs, and its
+    parameters (the same for the teacher's checker and the students' shield)."""
+
+    teacher: bool = True  # the teacher's checker corrects its planner's answers
+    students: bool = False  # the students' own actions are shielded while they explore
+    n_step: int = 5  # prediction horizon T_n in decision steps (also the planner tools' default)
+    weights: List[float] = field(default_factory=lambda: [1.0, 1.0, 1.0])  # priority a1, a2, a3
+    noise_std: float = 0.001  # priority noise sigma
+    margin_threshold: Optional[float] = 0.0  # m; None: predicted collisions only
+    headway_time: float = 1.2
+    headway_default: float = 60.0
+    margin_cap: float = 60.0
+    follow_up: FollowUp = FollowUp.idle
+    seed: Optional[int] = None  # the priority noise's seed; None: the run's seed
+
+
+def use_tools_value(v: Any) -> bool | str:
+    """``teacher.use_tools`` as the planner takes it: True, False or "auto"."""
+    s = str(v).strip().lower()
+    if s not in USE_TOOLS:
+        raise ExperimentConfigError(
+            f"teacher.use_tools={v!r}: allowed values are {', '.join(USE_TOOLS)}")
+    return {"true": True, "false": False}.get(s, "auto")

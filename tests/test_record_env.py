@@ -44,3 +44,32 @@ def test_recorded_episode_equals_env_states(tmp_path):
         assert frame["agents"]["observation"].shape == (8, 5, 7)
         assert (frame["agents"]["action"][frame["agents"]["alive"]] == 1).all()
     assert ep["metrics"]["reward"] == metrics["reward"]
+
+
+def test_recording_from_a_parallel_highway_batch(tmp_path):
+    """The training recorder over highway worker processes (ParallelMergeEnv): the scenes and
+    metrics come through the batch's public forwarding; env b writes train<b>_*, with the
+    episode's steps and outcome as the worker's MergeEnv saw them."""
+    from ldpd.environment import ParallelMergeEnv
+
+    env = make_env(1, "easy", num_envs=2, seed=3,
+                   record={"run_dir": str(tmp_path), "train_every": 1, "config": {}})
+    assert isinstance(env.base_env, ParallelMergeEnv)
+
+    def idle(td):
+        td.set(("agents", "action"), torch.ones_like(td.get(("agents", "alive")), dtype=torch.int64))
+        return td
+
+    roll = env.rollout(100, idle, break_when_any_done=True)
+    done = roll.get(("next", "done")).reshape(2, -1)
+    steps = roll.get(("next", "episode", "steps")).reshape(2, -1)
+    assert done[:, -1].any()  # an episode ended (crash or horizon): the rollout stopped there
+    env.close()
+    infos = {i.episode: i for i in list_episodes(tmp_path)}
+    assert sorted(infos) == [1_000_000, 2_000_000]
+    for b, eid in enumerate((1_000_000, 2_000_000)):
+        ep = load_episode(tmp_path, eid)
+        assert ep["meta"]["worker"] == b and len(ep["frames"]) == done.shape[1]
+        if bool(done[b, -1]):  # the episode ended in the rollout: its metrics were recorded
+            assert infos[eid].steps == int(steps[b, -1]) == len(ep["frames"])
+            assert ep["metrics"]["steps"] == int(steps[b, -1])

@@ -544,3 +544,41 @@ def test_teacher_config_validation():
     assert Teacher({"use_tools": "false"}, safety={"teacher": False}).planner.use_tools is False
     with pytest.raises(ValueError, match="use_tools"):
         Teacher({"use_tools": "sometimes"}, safety={"teacher": False})
+
+
+def test_query_modes_ask_only_some_cavs(fake_llm):
+    """teacher.query: `every` asks the LLM for every alive CAV; `conflict` only for CAVs on the
+    ramp / merge lane or with a non-safe conflict; `every_k` only on steps 0, k, 2k, ... The CAVs
+    that do not ask take the offline expert's action (counted as expert_answers)."""
+    from ldpd.teacher.expert import expert_action
+    from ldpd.teacher.teacher import Teacher
+
+    fake_llm.responder = lambda body: {"text": "Thought: keep lane.\nFinal Answer: IDLE"}
+    sc = env_scene(cavs=6, hvs=2, steps=3)  # decision step 3
+    n = int((sc.agent_vehicle >= 0).sum())
+
+    def run(**kw):
+        before = fake_llm.count
+        t = Teacher({"model": "openai/fake", "api_base": fake_llm.api_base, "timeout_s": 5.0,
+                     "num_retries": 0, "use_tools": False, **kw}, safety={"teacher": False})
+        d = t.decide(sc)
+        st = t.stats_dict()
+        return d, fake_llm.count - before, st["teacher/expert_answers"], t
+
+    d, req, expert, _ = run()
+    assert (req, expert) == (n, 0) and (d.action[d.valid] == IDLE).all()
+    d, req, expert, t = run(query="conflict")
+    recs = t.enhancer.enhance(sc)
+    asking = [r for r in recs if r.role in ("ramp", "merge") or any(c.level != "safe" for c in r.conflicts)]
+    assert 0 < len(asking) < n and (req, expert) == (len(asking), n - len(asking))
+    for r in recs:  # the others: exactly the expert's action
+        if r not in asking:
+            assert d.action[r.slot] == expert_action(sc, r.vehicle_id)[0]
+        else:
+            assert d.action[r.slot] == IDLE
+    d, req, expert, _ = run(query="every_k", query_k=2)  # step 3: nobody asks
+    assert (req, expert) == (0, n) and not d.fallback.any()
+    d, req, expert, _ = run(query="every_k", query_k=3)  # step 3: everybody asks
+    assert (req, expert) == (n, 0)
+    with pytest.raises(ValueError, match="query"):
+        Teacher({"model": "openai/fake", "query": "sometimes"})

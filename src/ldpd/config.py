@@ -153,7 +153,7 @@ POSITIVE = ("algo.lr", "algo.critic_lr", "algo.rms_eps", "algo.max_grad_norm",
             "algo.kfac.Tf", "train.episodes", "train.steps_per_batch", "train.eval_every",
             "train.eval_episodes", "env.num_envs", "env.workers", "threads",
             "teaching.update_epochs", "teaching.update_minibatches", "teacher.timeout_s",
-            "teacher.max_turns", "teacher.max_tokens", "teacher.concurrency", "safety.n_step",
+            "teacher.max_turns", "teacher.max_tokens", "teacher.concurrency", "teacher.query_k", "safety.n_step",
             "safety.margin_cap")
 NON_NEGATIVE = ("algo.entropy_coeff", "algo.critic_coeff", "teaching.episodes",
                 "teaching.lambda0", "teacher.epsilon", "teacher.num_retries",

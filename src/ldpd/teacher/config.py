@@ -38,6 +38,12 @@ class Engine(StrEnum):
     react = "react"  # the ReAct loop through litellm (what a real LLM uses; the expert too)
 
 
+class Query(StrEnum):
+    every = "every"  # every alive CAV asks the LLM at every step
+    conflict = "conflict"  # only CAVs with a non-safe conflict, or on the ramp / merge lane
+    every_k = "every_k"  # a CAV asks every query_k-th step; otherwise the expert answers
+
+
 class Execute(StrEnum):
     teacher = "teacher"  # the teacher's action drives the env (its demonstrations fill the buffer)
     student = "student"  # the student acts; the teacher only enters the KL term
@@ -87,6 +93,9 @@ class TeacherConfig:
     max_turns: int = 4
     use_tools: Union[bool, str] = "auto"  # true | false | auto (USE_TOOLS)
     loose_parse: bool = False  # accept an action only mentioned in free text (no Final Answer:)
+    # which CAVs ask the LLM; the others take the offline expert's action (counted)
+    query: Query = Query.every
+    query_k: int = 5  # query=every_k: ask on steps 0, k, 2k, ...
     tools_warn_after: int = 20  # warn once when this many tool requests got no tool call
     # the distillation target: 1 - epsilon (k - 1) on the teacher's action, epsilon elsewhere
     epsilon: float = 0.01

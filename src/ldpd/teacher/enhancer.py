@@ -44,13 +44,14 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from dataclasses import asdict, dataclass
 from functools import lru_cache
 from typing import Any
 
 
 
-from ldpd.envs.config import ACTION_LABELS, ACTIONS
+from ldpd.vocab import ACTION_LABELS, ACTIONS
 from ldpd.envs.road import RoadSpec
 from ldpd.envs.scene import CAV, Scene
 
@@ -693,8 +694,6 @@ def describe(rec: CAVRecord, scene: Scene | None = None) -> str:
 
 def record_from_text(text: str) -> dict[str, Any] | None:
     """The ego JSON block of a scenario text (``None`` if there is none)."""
-    import re
-
     for m in re.finditer(r"```json\s*(\{.*?\})\s*```", text or "", re.S):
         try:
             val = json.loads(m.group(1))

@@ -16,7 +16,7 @@ See ``docs/safety_checker.md`` for the definitions and the choices where the pap
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -377,8 +377,6 @@ class SafetyChecker:
 
 def _select(traj, b: int):
     """Rollout ``b`` of a batched trajectory as a batch of one (same layout as ``base``)."""
-    from dataclasses import replace
-
     sl = slice(b, b + 1)
     return replace(traj, x=traj.x[:, sl], y=traj.y[:, sl], speed=traj.speed[:, sl],
                    heading=traj.heading[:, sl], lane=traj.lane[:, sl],

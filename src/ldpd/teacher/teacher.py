@@ -40,8 +40,8 @@ import numpy as np
 from ldpd.envs.scene import Scene
 from ldpd.schema import nested_config, plain
 from ldpd.teacher.enhancer import Enhancer, EnhancerConfig
-from ldpd.teacher.config import SafetyConfig, TeacherConfig, use_tools_value
-from ldpd.teacher.expert import ExpertConfig, register_expert
+from ldpd.teacher.config import Query, SafetyConfig, TeacherConfig, use_tools_value
+from ldpd.teacher.expert import PROVIDER, ExpertConfig, expert_action, register_expert
 from ldpd.teacher.llm import LLMClient
 from ldpd.teacher.planner import Planner, PlanResult
 from ldpd.teacher.safety_checker import SafetyChecker
@@ -50,6 +50,7 @@ from ldpd.vocab import ACTIONS, IDLE
 __all__ = ["Teacher", "TeacherDecision", "DEFAULTS", "make_safety_checker", "teacher_probs"]
 
 log = logging.getLogger(__name__)
+QUERIES = tuple(q.value for q in Query)
 
 
 #: The Teacher's keys and defaults: ``ldpd.teacher.config.TeacherConfig``'s fields (less ``kind``, which
@@ -142,15 +143,20 @@ class Teacher:
         self.safety = s = safety_settings(safety)
         if not 0.0 <= float(c["epsilon"]) < 1.0:
             raise ValueError(f"epsilon={c['epsilon']!r}: must be in [0, 1)")
+        if str(c["query"]) not in QUERIES or int(c["query_k"]) < 1:
+            raise ValueError(f"query={c['query']!r}, query_k={c['query_k']!r}: query is one of "
+                             f"{', '.join(QUERIES)} and query_k >= 1")
         try:
             enhancer_cfg = nested_config(c["enhancer"], EnhancerConfig)
             expert_cfg = nested_config(c["expert"], ExpertConfig)
+            self.expert_cfg = expert_cfg
         except (TypeError, ValueError) as e:
             raise ValueError(f"teacher enhancer / expert config: {e}") from None
         use_tools = use_tools_value(c["use_tools"])  # True | False | "auto"
         model = str(c["model"])
         supports_tools = c["supports_tools"]
-        if model.split("/", 1)[0] == "ldpd_expert":
+        self.is_expert = model.split("/", 1)[0] == PROVIDER
+        if self.is_expert:
             register_expert("ldpd_expert", expert_cfg)
             if supports_tools is None:
                 supports_tools = True
@@ -183,6 +189,7 @@ class Teacher:
         self.checker = make_safety_checker(s, seed) if s["teacher"] else None
         self.epsilon = float(c["epsilon"])
         self.counters: dict[str, float] = {"decisions": 0, "cav_decisions": 0, "fallbacks": 0, "corrections": 0,
+                                           "expert_answers": 0,
                                            "tool_calls": 0, "turns": 0, "decide_s": 0.0, "planner_s": 0.0,
                                            "safety_s": 0.0}
         self.fallback_counts: dict[str, int] = {}
@@ -201,7 +208,11 @@ class Teacher:
         each scene in order (the same noise stream as one ``decide`` after the other)."""
         t0 = time.perf_counter()
         records = [self.enhancer.enhance(sc) for sc in scenes]
-        plans = self.planner.plan_many(scenes, records) if any(records) else [[] for _ in scenes]
+        asks = [[self._asks(sc, r) for r in recs] for sc, recs in zip(scenes, records)]
+        ask = [[r for r, a in zip(recs, ak) if a] for recs, ak in zip(records, asks)]
+        plans = self.planner.plan_many(scenes, ask) if any(ask) else [[] for _ in scenes]
+        for k, (sc, recs, ak) in enumerate(zip(scenes, records, asks)):
+            plans[k] = plans[k] + [self._expert_plan(sc, r) for r, a in zip(recs, ak) if not a]
         self.counters["planner_s"] += time.perf_counter() - t0
         out = [self._finish(sc, p) for sc, p in zip(scenes, plans)]
         self.counters["decide_s"] += time.perf_counter() - t0
@@ -257,6 +268,24 @@ class Teacher:
         self.counters["safety_s"] += t2 - t1
         return TeacherDecision(action=action, probs=probs, valid=valid, corrected=corrected, fallback=fallback,
                                reasoning=reasoning, plans=plans, proposed=np.where(alive, proposed, -1))
+
+    def _asks(self, scene: Scene, rec) -> bool:
+        """Does this CAV ask the LLM now (``teacher.query``)? The expert model itself always
+        "asks": its answers are the expert's anyway."""
+        q = str(self.cfg["query"])
+        if q == "every" or self.is_expert:
+            return True
+        if q == "conflict":
+            return rec.role in ("ramp", "merge") or any(c.level != "safe" for c in rec.conflicts)
+        return int(scene.step) % int(self.cfg["query_k"]) == 0
+
+    def _expert_plan(self, scene: Scene, rec) -> PlanResult:
+        """The offline expert's answer for a CAV that does not ask (no request)."""
+        action, thought = expert_action(scene, rec.vehicle_id, self.expert_cfg)
+        self.counters["expert_answers"] += 1
+        return PlanResult(slot=rec.slot, vehicle_id=rec.vehicle_id, action=int(action),
+                          action_name=ACTIONS[int(action)], proposed=int(action),
+                          reason=f"[expert] {thought}", parse_source="expert")
 
     def _safe_actions(self, scene: Scene) -> np.ndarray:
         A = int(scene.agent_vehicle.shape[0])

@@ -274,9 +274,13 @@ class Trainer:
         n_envs = int(cfg.env.num_envs)
         self._t0 = time.perf_counter()
         progress = Progress(total, cfg.train.progress, initial=self.episode)
+        devices = {}
+        if self.device.type != "cpu":  # students on the GPU, the env wherever its backend runs
+            devices = {"policy_device": self.device, "env_device": self.env.device,
+                       "storing_device": self.device}
         collector = Collector(self.env, self._policy(),
                               frames_per_batch=n_envs * int(cfg.train.steps_per_batch),
-                              total_frames=-1, auto_register_policy_transforms=False)
+                              total_frames=-1, auto_register_policy_transforms=False, **devices)
         next_eval = (self.episode // cfg.train.eval_every + 1) * cfg.train.eval_every
         deadline = (self._t0 + 60 * cfg.train.max_minutes) if cfg.train.max_minutes else None
         last_logs: dict = {}

@@ -1,4 +1,5 @@
 import os
+import socket
 import sys
 
 import pytest
@@ -13,3 +14,17 @@ def fake_llm():
 
     with FakeLLMServer() as server:
         yield server
+
+
+@pytest.fixture(autouse=True)
+def _loopback_only(monkeypatch):
+    """Any TCP connect to a non-loopback address fails the test: no test may need the internet."""
+    real_connect = socket.socket.connect
+
+    def connect(self, addr):
+        if isinstance(addr, tuple) and addr and isinstance(addr[0], str):
+            if not (addr[0].startswith("127.") or addr[0] in ("::1", "localhost")):
+                raise AssertionError(f"test tried to reach {addr!r}")
+        return real_connect(self, addr)
+
+    monkeypatch.setattr(socket.socket, "connect", connect)

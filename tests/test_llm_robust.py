@@ -57,20 +57,6 @@ def wait_until(cond, timeout: float = 3.0) -> bool:
     return cond()
 
 
-@pytest.fixture(autouse=True)
-def _loopback_only(monkeypatch):
-    """Any TCP connect to a non-loopback address fails the test (no internet in tests)."""
-    real_connect = socket.socket.connect
-
-    def connect(self, addr):
-        if isinstance(addr, tuple) and addr and isinstance(addr[0], str):
-            if not (addr[0].startswith("127.") or addr[0] in ("::1", "localhost")):
-                raise AssertionError(f"test tried to reach {addr!r}")
-        return real_connect(self, addr)
-
-    monkeypatch.setattr(socket.socket, "connect", connect)
-
-
 @pytest.fixture(scope="module", autouse=True)
 def _warm_litellm():
     """Pay litellm's lazy imports before the timed tests."""

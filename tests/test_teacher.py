@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 import logging
 import os
-import socket
 
 import numpy as np
 import pytest
@@ -19,21 +18,7 @@ from ldpd.envs.scene import CAV, HV, Scene  # noqa: E402
 from ldpd.teacher import tools  # noqa: E402
 from ldpd.teacher.enhancer import Enhancer, EnhancerConfig, danger_level, record_from_text, ttcp  # noqa: E402
 
-LANE_LEFT, IDLE, LANE_RIGHT, FASTER, SLOWER = range(5)
-
-
-@pytest.fixture(autouse=True)
-def _loopback_only(monkeypatch):
-    """Any TCP connect to a non-loopback address fails the test (no internet in tests)."""
-    real_connect = socket.socket.connect
-
-    def connect(self, addr):
-        if isinstance(addr, tuple) and addr and isinstance(addr[0], str):
-            if not (addr[0].startswith("127.") or addr[0] in ("::1", "localhost")):
-                raise AssertionError(f"test tried to reach {addr!r}")
-        return real_connect(self, addr)
-
-    monkeypatch.setattr(socket.socket, "connect", connect)
+from ldpd.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, SLOWER  # noqa: E402,F401
 
 
 # ------------------------------------------------------------------------------------------------

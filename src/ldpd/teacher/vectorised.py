@@ -146,20 +146,9 @@ class SceneBatch:
     N: int
     A: int
     present: np.ndarray  # bool [B, N]
-    vid: np.ndarray
-    kind: np.ndarray
-    x: np.ndarray
-    y: np.ndarray
-    heading: np.ndarray
-    speed: np.ndarray
-    length: np.ndarray
-    width: np.ndarray
-    lane: np.ndarray
-    target_lane: np.ndarray
-    target_speed: np.ndarray
-    speed_index: np.ndarray
-    crashed: np.ndarray
-    timer: np.ndarray
+    # the Scene's per-vehicle arrays (VEHICLE_FIELDS: vid, kind, x, y, ...), each [B, N] and
+    # read as attributes (sb.x, sb.speed, ...)
+    vehicles: dict
     impact: np.ndarray  # [B, N, 2], NaN rows: none
     agent_vehicle: np.ndarray  # int [B, A], row in the env's block, -1: none
     action_mask: np.ndarray  # bool [B, A, 5]
@@ -171,6 +160,12 @@ class SceneBatch:
     t: np.ndarray  # [B]
     step: np.ndarray  # [B]
     scenes: list = field(default_factory=list, repr=False)
+
+    def __getattr__(self, name: str):
+        vehicles = self.__dict__.get("vehicles")
+        if vehicles is not None and name in vehicles:
+            return vehicles[name]
+        raise AttributeError(f"SceneBatch has no {name!r}")
 
     @property
     def alive(self) -> np.ndarray:
@@ -205,8 +200,8 @@ class SceneBatch:
             t=0.0, step=0, remove_exited=remove_exited, nb=B)
 
 
-_FIELDS = ("vid", "kind", "x", "y", "heading", "speed", "length", "width", "lane", "target_lane",
-           "target_speed", "speed_index", "crashed", "timer")
+VEHICLE_FIELDS = ("vid", "kind", "x", "y", "heading", "speed", "length", "width", "lane",
+                  "target_lane", "target_speed", "speed_index", "crashed", "timer")
 _PAD = {"vid": -1, "kind": HV, "length": 5.0, "width": 2.0, "speed_index": -1}
 _DT = {"vid": np.int64, "kind": np.int8, "lane": np.int64, "target_lane": np.int64,
        "speed_index": np.int64, "crashed": bool}
@@ -227,7 +222,8 @@ def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
     B = len(scenes)
     N = max(1, max(s.n for s in scenes))
     A = max(int(s.agent_vehicle.shape[0]) for s in scenes)
-    out = {k: np.full((B, N), _PAD.get(k, 0), dtype=_DT.get(k, np.float64)) for k in _FIELDS}
+    out = {k: np.full((B, N), _PAD.get(k, 0), dtype=_DT.get(k, np.float64))
+           for k in VEHICLE_FIELDS}
     present = np.zeros((B, N), dtype=bool)
     impact = np.full((B, N, 2), np.nan)
     av = np.full((B, A), -1, dtype=np.int64)
@@ -237,7 +233,7 @@ def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
     step = np.zeros(B, dtype=np.int64)
     for b, s in enumerate(scenes):
         n, a = s.n, int(s.agent_vehicle.shape[0])
-        for k in _FIELDS:
+        for k in VEHICLE_FIELDS:
             out[k][b, :n] = getattr(s, k)
         present[b, :n] = True
         if s.impact is not None:
@@ -250,7 +246,7 @@ def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
                       agent_vehicle=av, action_mask=mask, n_slots=n_slots,
                       target_speeds=np.asarray(s0.target_speeds, dtype=float),
                       hv_params=dict(s0.hv_params), dt=float(s0.dt), frames=int(s0.frames),
-                      t=t, step=step, scenes=scenes, **out)
+                      t=t, step=step, scenes=scenes, vehicles=out)
 
 
 # ----------------------------------------------------------------------------------------------

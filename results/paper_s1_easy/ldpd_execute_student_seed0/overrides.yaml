@@ -1,0 +1,9 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- env.backend=batched
+- env.num_envs=8
+- seed=0
+- teaching.execute=student
+- train.progress=log

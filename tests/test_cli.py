@@ -208,9 +208,10 @@ def test_checkpoint_scores_the_same_on_both_backends(runs):
         results[backend] = json.loads((out / "eval.json").read_text())
     h, b = results["highway"], results["batched"]
     assert b["backend"] == "batched" and b["episodes"] == h["episodes"] == 4
+    # both from the envs' float64 arrays (episode_end): equal but for summation order
     assert b["success_rate"] == h["success_rate"] and b["collision_rate"] == h["collision_rate"]
-    assert b["reward"] == pytest.approx(h["reward"], rel=1e-5)
-    assert b["avg_speed"] == pytest.approx(h["avg_speed"], rel=1e-5)
+    assert b["reward"] == pytest.approx(h["reward"], rel=1e-12)
+    assert b["avg_speed"] == pytest.approx(h["avg_speed"], rel=1e-12)
 
 
 # ---------------------------------------------------------------------------- pinned numbers

@@ -18,7 +18,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import ExplorationType, set_exploration_type, step_mdp
 
 from ldpd.record.frames import make_frame
-from ldpd.vocab import DONE, EPISODE, EPISODE_SEED, REWARD
+from ldpd.vocab import DONE, EPISODE_SEED, REWARD
 
 Act = Callable[[TensorDict, object], TensorDict]
 
@@ -99,11 +99,8 @@ def run_episodes_batched(env, act: Act, seeds) -> list[dict]:
         td = act(td, env)
         td = env.step(td)
         done = td.get(("next", DONE)).reshape(-1)
-        ep = td.get(("next", EPISODE))
         for b in done.nonzero().reshape(-1).tolist():
-            if out[b] is None:
-                m = {k: float(ep.get(k)[b]) for k in ep.keys()}
-                out[b] = {**m, "success": bool(m["success"]), "collision": bool(m["collision"]),
-                          "pet": list(env.episode_pets(b)), "seed": int(seeds[b])}
+            if out[b] is None:  # the env's own end-of-episode dict, as on the highway backend
+                out[b] = {**env.episode_end(b), "seed": int(seeds[b])}
         td = step_mdp(td)
     return out

@@ -34,7 +34,7 @@ from ldpd.schema import ExperimentConfigError, nested_config, plain  # noqa: F40
 from ldpd.students.config import (ALGORITHMS, AlgoConfig, KFACConfig, LDPDConfig,  # noqa: F401
                                   MAA2CConfig, MAACKTRConfig, MAPPOConfig, algo_config,
                                   algo_schema)
-from ldpd.teacher.config import (USE_TOOLS, CacheMode, Execute, FollowUp,  # noqa: F401
+from ldpd.teacher.config import (USE_TOOLS, CacheMode, Execute, FollowUp, LABELS,  # noqa: F401
                                  SafetyConfig, TeacherConfig, TeacherKind, TeachingConfig,
                                  use_tools_value)
 from ldpd.teacher.enhancer import EnhancerConfig
@@ -156,7 +156,7 @@ POSITIVE = ("algo.lr", "algo.critic_lr", "algo.rms_eps", "algo.max_grad_norm",
             "teacher.max_turns", "teacher.max_tokens", "teacher.concurrency", "teacher.query_k", "safety.n_step",
             "safety.margin_cap")
 NON_NEGATIVE = ("algo.entropy_coeff", "algo.critic_coeff", "teaching.episodes",
-                "teaching.lambda0", "teacher.epsilon", "teacher.num_retries",
+                "teaching.lambda0", "teaching.label_wait_s", "teacher.epsilon", "teacher.num_retries",
                 "teacher.temperature", "safety.noise_std", "record.train_every")
 
 
@@ -194,6 +194,12 @@ def check(cfg: Any) -> None:
     _choice("teacher.kind", t.kind, list(TeacherKind))
     _choice("teacher.cache_mode", t.cache_mode, list(CacheMode))
     _choice("teaching.execute", cfg.teaching.execute, list(Execute))
+    _choice("teaching.labels", cfg.teaching.labels, LABELS)
+    if cfg.teaching.labels == "async" and cfg.teaching.execute != Execute.student:
+        raise ExperimentConfigError(
+            f"teaching.labels=async with teaching.execute={cfg.teaching.execute}: the teacher's "
+            "action is executed at the step it labels; asynchronous labels need "
+            "teaching.execute=student")
     use_tools_value(t.use_tools)
     if not t.epsilon < 1:
         raise ExperimentConfigError(f"teacher.epsilon={t.epsilon!r}: must be in [0, 1)")

@@ -143,13 +143,14 @@ def make_backend(scenario: int = 1, density: str = "easy", num_envs: int = 1,
 def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: int | None = None,
              parallel: bool = True, device: str = "cpu", render_mode: str | None = None,
              record: dict | None = None, workers: int = 1, backend: str = "highway",
-             teacher=None, **config_overrides):
+             teacher=None, labels: str = "sync", **config_overrides):
     """The env a run trains on: the backend, then the recorder and the teacher transforms.
 
     ``record={"run_dir", "train_every", "config", "episodes_per_file"}`` records every
     ``train_every``-th training episode of each env (env b writes ``train<b>_*.mcap``).
     ``teacher``: a ``ldpd.teacher.Teacher``; its advice is in every reset's and step's
-    tensordict while ``TeacherTransform.active``. A teacher reads every env's scene each step,
+    tensordict while ``TeacherTransform.active``; ``labels="async"`` labels in a background
+    thread without holding the step (``TeacherTransform.fill``). A teacher reads every env's scene each step,
     so the highway backend's envs then stay in this process (``parallel`` is ignored)."""
     parallel = bool(parallel) and teacher is None
     env = make_backend(scenario, density, num_envs, seed, parallel, device, render_mode,
@@ -158,7 +159,7 @@ def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: 
     advice = None
     if teacher is not None:
         n_agents = env.observation_spec["agents", "alive"].shape[-1]
-        advice = TeacherTransform(teacher, n_agents)
+        advice = TeacherTransform(teacher, n_agents, asynchronous=str(labels) == "async")
     if record and record.get("train_every"):
         transforms.append(RecordTransform(
             record["run_dir"], record["train_every"], record.get("config", {}),

@@ -82,6 +82,7 @@ def build_env(cfg, num_envs: int, seed: int, teacher=None, record: dict | None =
         workers = num_envs
     return make_env(num_envs=num_envs, seed=seed, parallel=parallel, backend=backend,
                     record=record, workers=workers, teacher=teacher,
+                    labels=str(cfg.teaching.labels) if teacher is not None else "sync",
                     device=str(device) if backend == "batched" else "cpu", **env_overrides(cfg))
 
 
@@ -305,6 +306,9 @@ class Trainer:
                     steps = {"epochs": max(int(cfg.algo.epochs), int(cfg.teaching.update_epochs)),
                              "minibatches": max(int(cfg.algo.minibatches),
                                                 int(cfg.teaching.update_minibatches))}
+                    advice = teacher_transform(self.env)
+                    if advice is not None:  # asynchronous labels: what has arrived by now
+                        advice.fill(batch, float(cfg.teaching.label_wait_s))
                 last_logs = self.algo.update(batch, kl_weight=w, **steps)
                 if w > 0:
                     self._teaching_line(progress)
@@ -376,6 +380,8 @@ class Trainer:
             requests = (f"{st['teacher/requests']:.0f} requests "
                         f"({st['teacher/requests'] / taught:.1f}/episode, mean latency "
                         f"{st.get('teacher/latency_mean_s', 0.0):.3f} s), ")
+        if "teacher/labels_async" in st:  # teaching.labels=async: labels that came too late
+            requests += f"labels late {st['teacher/labels_late_rate']:.1%}, "
         progress.line(
             f"teaching {min(self.episode, int(self.cfg.teaching.episodes))}/"
             f"{int(self.cfg.teaching.episodes)} episodes: {requests}fallbacks "
@@ -400,6 +406,9 @@ class Trainer:
         if self.recorder is not None:
             self.recorder.close()
         self.loggers.close()
+        advice = teacher_transform(self.env)
+        if advice is not None:
+            advice.close()
         for env in (self.env, self.eval_env):
             try:
                 env.close()

@@ -57,5 +57,7 @@ TEACHER_ACTION = (AGENTS, "teacher_action")  # int64 [A], -1 where no advice
 TEACHER_PROBS = (AGENTS, "teacher_probs")  # float32 [A, 5]
 TEACHER_VALID = (AGENTS, "teacher_valid")  # bool [A]
 TEACHER_CORRECTED = (AGENTS, "teacher_corrected")  # bool [A]
+# teaching.labels=async: the label's ticket (job * num_envs + env), -1 when none is pending
+TEACHER_TICKET = (AGENTS, "teacher_ticket")  # int64 [A]
 TEACHER_KEYS = {"action": TEACHER_ACTION, "probs": TEACHER_PROBS, "valid": TEACHER_VALID,
-                "corrected": TEACHER_CORRECTED}
+                "corrected": TEACHER_CORRECTED, "ticket": TEACHER_TICKET}

@@ -55,6 +55,10 @@ class FollowUp(StrEnum):  # ldpd.sim.physics.FOLLOW_UPS
 
 
 USE_TOOLS = ("auto", "true", "false")
+# teaching.labels: sync (every step waits for the teacher's labels; deterministic) or async (the
+# collector does not wait; labels missing at the update are teacher_valid=False). A plain string:
+# "async" is a Python keyword, so it cannot name an Enum member for Hydra.
+LABELS = ("sync", "async")
 
 
 #: teacher.enhancer.*: the Observation Enhancer's parameters (``ldpd.teacher.enhancer``)
@@ -115,6 +119,11 @@ class TeachingConfig:
     # 100-step batch is far too few to imitate the teacher before the first evaluations.
     update_epochs: int = 4
     update_minibatches: int = 4
+    # With execute=student the teacher's labels only enter the KL term, so a slow LLM need not
+    # hold the collector: labels=async asks in a background thread, and the update waits at most
+    # label_wait_s for the labels of its batch (the rest are teacher_valid=False, counted).
+    labels: str = "sync"  # LABELS
+    label_wait_s: float = 0.0
 
 
 @dataclass

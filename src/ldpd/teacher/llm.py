@@ -756,6 +756,9 @@ class LLMClient:
         self._setup_streak: dict[str, int] = {}  # consecutive failures per setup category
         self._setup_trip: tuple[str, int, str | None] | None = None  # (category, n, detail) to raise
         self._rng = random.Random(0)  # backoff jitter (private: never touches the global `random`)
+        # litellm's first import takes seconds: pay it here, in the caller's thread, rather than
+        # inside the first round (under its deadline, or in an asynchronous labelling thread)
+        _litellm()
 
     def __repr__(self) -> str:
         return f"LLMClient(model={self.model!r}, api_base={self.api_base!r})"

@@ -8,11 +8,21 @@ batch and writes (``ldpd.vocab.TEACHER_KEYS``)
     ("agents", "teacher_probs")      float [A, 5] (masked, renormalised, epsilon floor)
     ("agents", "teacher_valid")      bool  [A]
     ("agents", "teacher_corrected")  bool  [A]   (the Safety Checker changed the LLM's choice)
+    ("agents", "teacher_ticket")     int64 [A]   (asynchronous labels only, else -1)
 
 so the next policy call (and the batch the students learn from) carries it. When teaching is
 off it writes the neutral values without calling anything: no LLM request after the teaching
 phase. The teacher's reasoning text (for the MCAP recorder) is not tensor data: it is kept per
 env and read through ``TeacherTransform.reasoning(b)``, the one channel to the recorder.
+
+With ``asynchronous=True`` (``teaching.labels=async``, only with ``execute="student"``, where
+no executed action depends on the label) the step does not wait: the scenes are handed to one
+background thread, the step writes ``teacher_valid=False`` and a ticket, and before the update
+the trainer calls ``fill(batch, wait_s)``, which writes the labels that have arrived into the
+batch. A label still missing then stays invalid (counted as ``teacher/labels_late``) and its
+request is cancelled if it has not started, so a slow LLM costs labels, never collector time.
+Arrival depends on timing, so such a run is not bit-for-bit repeatable unless ``wait_s`` is
+long enough for every label (then it equals the synchronous run).
 
 The scenes come from the backend env's per-env interface (``scenes(envs)``), so the transform
 is the same on every backend; a partial reset asks the teacher about the reset envs alone.
@@ -27,6 +37,9 @@ lets students use the teacher's tools while exploring).
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as wait_futures
+
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
@@ -38,19 +51,25 @@ from ldpd.teacher.expert import PROVIDER as EXPERT_PROVIDER
 from ldpd.teacher.teacher import Teacher
 from ldpd.teacher.vectorised import VectorisedTeacher
 from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ALIVE, N_ACTIONS, TEACHER_ACTION, TEACHER_KEYS,
-                        TEACHER_VALID)
+                        TEACHER_TICKET, TEACHER_VALID)
 
 EXECUTE = ("teacher", "student")
 
 
 class TeacherTransform(Transform):
-    def __init__(self, teacher, n_agents: int):
+    def __init__(self, teacher, n_agents: int, asynchronous: bool = False):
         super().__init__(in_keys=[], out_keys=list(TEACHER_KEYS.values()))
         self.teacher = teacher
         self.n_agents = n_agents
         self.active = True
+        self.asynchronous = bool(asynchronous)
         self._last: dict | None = None
         self._reasoning: list = []
+        self._pool: ThreadPoolExecutor | None = None
+        self._jobs: dict[int, Future] = {}  # job number -> {env: TeacherDecision}
+        self._n_jobs = 0
+        self._n_envs = 1
+        self.label_counts = {"labels_async": 0, "labels_late": 0}
 
     def reasoning(self, b: int) -> list[str] | None:
         """The teacher's text for env ``b``'s present state (None: no advice)."""
@@ -61,7 +80,8 @@ class TeacherTransform(Transform):
         return {"action": torch.full((*batch, A), -1, dtype=torch.int64),
                 "probs": torch.zeros((*batch, A, N_ACTIONS), dtype=torch.float32),
                 "valid": torch.zeros((*batch, A), dtype=torch.bool),
-                "corrected": torch.zeros((*batch, A), dtype=torch.bool)}
+                "corrected": torch.zeros((*batch, A), dtype=torch.bool),
+                "ticket": torch.full((*batch, A), -1, dtype=torch.int64)}
 
     def _advise(self, td: TensorDictBase, only=None) -> TensorDictBase:
         """Advice for the envs in ``only`` (all by default); the others keep the advice they
@@ -82,13 +102,16 @@ class TeacherTransform(Transform):
             for k in flat:
                 flat[k][i] = neutral[k]
         if self.active and envs:
-            scenes = self.parent.base_env.scenes(envs)
-            for i, d in zip(envs, self.teacher.decide_many(scenes)):
-                self._reasoning[i] = list(d.reasoning)
-                flat["action"][i] = torch.as_tensor(d.action, dtype=torch.int64)
-                flat["probs"][i] = torch.as_tensor(d.probs, dtype=torch.float32)
-                flat["valid"][i] = torch.as_tensor(d.valid, dtype=torch.bool)
-                flat["corrected"][i] = torch.as_tensor(d.corrected, dtype=torch.bool)
+            scenes = self.parent.base_env.scenes(envs)  # copies: the env may step on meanwhile
+            if self.asynchronous:
+                job = self._submit(envs, scenes)
+                self._n_envs = n
+                for i in envs:
+                    flat["ticket"][i] = job * n + i
+            else:
+                for i, d in zip(envs, self.teacher.decide_many(scenes)):
+                    self._reasoning[i] = list(d.reasoning)
+                    _write(flat, i, d)
         self._last = out
         for k, v in out.items():
             td.set(TEACHER_KEYS[k], v.to(td.device) if td.device is not None else v)
@@ -111,13 +134,89 @@ class TeacherTransform(Transform):
         agents[TEACHER_KEYS["action"][1]] = Unbounded(shape=lead, dtype=torch.int64, device=dev)
         agents[TEACHER_KEYS["probs"][1]] = Unbounded(shape=(*lead, N_ACTIONS),
                                                      dtype=torch.float32, device=dev)
+        agents[TEACHER_KEYS["ticket"][1]] = Unbounded(shape=lead, dtype=torch.int64, device=dev)
         for k in ("valid", "corrected"):
             agents[TEACHER_KEYS[k][1]] = Categorical(n=2, shape=lead, dtype=torch.bool,
                                                      device=dev)
         return observation_spec
 
     def stats(self) -> dict:
-        return self.teacher.stats_dict()
+        out = self.teacher.stats_dict()
+        if self.asynchronous:
+            out.update({f"teacher/{k}": float(v) for k, v in self.label_counts.items()})
+            n = self.label_counts["labels_async"]
+            out["teacher/labels_late_rate"] = self.label_counts["labels_late"] / n if n else 0.0
+        return out
+
+    # ------------------------------------------------------------ asynchronous labels
+    def _submit(self, envs: list[int], scenes: list) -> int:
+        if self._pool is None:  # one thread: jobs run in order (the Safety Checker's noise stream)
+            self._pool = ThreadPoolExecutor(1, thread_name_prefix="ldpd-labels")
+        job = self._n_jobs
+        self._n_jobs += 1
+
+        def label():
+            return dict(zip(envs, self.teacher.decide_many(scenes)))
+
+        self._jobs[job] = self._pool.submit(label)
+        return job
+
+    def fill(self, batch: TensorDictBase, wait_s: float = 0.0) -> int:
+        """Writes the asynchronous labels of ``batch``'s states that have arrived (waiting at
+        most ``wait_s`` for the rest) and returns how many alive CAV labels are still missing;
+        those stay ``teacher_valid=False``. A teacher's error (an LLM setup error) surfaces
+        here, as it would in the step. No-op for synchronous labels."""
+        if not self.asynchronous or TEACHER_TICKET not in batch.keys(True):
+            return 0
+        A, n = self.n_agents, self._n_envs
+        ticket = batch.get(TEACHER_TICKET).reshape(-1, A)[:, 0].cpu()  # one per env-step row
+        codes = torch.unique(ticket[ticket >= 0]).tolist()
+        if not codes:
+            return 0
+        jobs = sorted({c // n for c in codes})
+        if wait_s > 0:
+            wait_futures([self._jobs[j] for j in jobs if j in self._jobs], timeout=wait_s)
+        alive = batch.get(ALIVE).reshape(-1, A).cpu()
+        cols = {k: batch.get(TEACHER_KEYS[k]).cpu().clone() for k in
+                ("action", "probs", "valid", "corrected")}
+        flat = {k: v.reshape(-1, A, *v.shape[batch.ndim + 1:]) for k, v in cols.items()}
+        late = 0
+        for c in codes:
+            job, b = divmod(c, n)
+            fut = self._jobs.get(job)
+            rows = (ticket == c).nonzero().reshape(-1)
+            n_alive = int(alive[rows].sum())
+            self.label_counts["labels_async"] += n_alive
+            if fut is None or not fut.done() or fut.cancelled():
+                late += n_alive
+                continue
+            d = fut.result()[b]  # re-raises the teacher's error in the trainer's thread
+            for r in rows.tolist():
+                _write(flat, r, d)
+        self.label_counts["labels_late"] += late
+        for j in [j for j in self._jobs if j <= jobs[-1]]:  # stale now: never wait for them
+            self._jobs.pop(j).cancel()
+        for k, v in flat.items():
+            batch.set(TEACHER_KEYS[k], v.reshape(cols[k].shape).to(batch.get(TEACHER_KEYS[k]).device))
+        return late
+
+    def close(self) -> None:
+        """Stops the labelling thread: queued jobs are dropped, a running one gets a few
+        seconds to end (an LLM round cannot be interrupted from here)."""
+        if self._pool is not None:
+            running = [f for f in self._jobs.values() if not f.cancel()]
+            wait_futures(running, timeout=5.0)
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+        self._jobs.clear()
+
+
+def _write(flat: dict, i: int, d) -> None:
+    """Row ``i`` of the flat [rows, A, ...] teacher columns from one scene's decision."""
+    flat["action"][i] = torch.as_tensor(d.action, dtype=torch.int64)
+    flat["probs"][i] = torch.as_tensor(d.probs, dtype=torch.float32)
+    flat["valid"][i] = torch.as_tensor(d.valid, dtype=torch.bool)
+    flat["corrected"][i] = torch.as_tensor(d.corrected, dtype=torch.bool)
 
 
 class TeacherExecutor(TensorDictModuleBase):

@@ -40,7 +40,9 @@ def rows(run_dir: Path) -> list[dict]:
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("runs")
-    return tmp, {algo: train(tmp, algo, f"algo={algo}") for algo in ("maa2c", "mappo", "maacktr")}
+    # highway-env itself (the pinned numbers below were made on it; the default is batched)
+    return tmp, {algo: train(tmp, algo, f"algo={algo}", "env.backend=highway")
+                 for algo in ("maa2c", "mappo", "maacktr")}
 
 
 @pytest.mark.parametrize("algo", ["maa2c", "mappo", "maacktr"])
@@ -63,9 +65,9 @@ def test_smoke_run_writes_the_run_directory(runs, algo):
 
 def test_same_seed_same_eval_json(runs):
     tmp, dirs = runs
-    again = train(tmp, "maa2c_again", "algo=maa2c")
+    again = train(tmp, "maa2c_again", "algo=maa2c", "env.backend=highway")
     assert (again / "eval.json").read_text() == (dirs["maa2c"] / "eval.json").read_text()
-    other = train(tmp, "maa2c_seed1", "algo=maa2c", "seed=1")
+    other = train(tmp, "maa2c_seed1", "algo=maa2c", "seed=1", "env.backend=highway")
     assert (other / "eval.json").read_text() != (dirs["maa2c"] / "eval.json").read_text()
 
 
@@ -111,11 +113,11 @@ def test_sweep_two_seeds(tmp_path, launcher):
     ("teacher.use_tools=sometimes", ["teacher.use_tools='sometimes'", "auto, true, false"], 2),
     ("safety_check=true", ["safety_check"], 1),  # now safety.students
     ("+env.overrides.lane_widht=3", ["lane_widht", "lane_width"], 2),
-    ("env.workers=2", ["env.workers=2", "env.backend=batched"], 2),
+    ("env.workers=2 env.backend=highway", ["env.workers=2", "env.backend=batched"], 2),
     ("env.workers=0", ["env.workers=0", "> 0"], 2),
 ])
 def test_bad_overrides_fail_before_work(tmp_path, override, words, rc):
-    r = cli("ldpd.run", override, "experiment=smoke", f"hydra.run.dir={tmp_path}/bad",
+    r = cli("ldpd.run", *override.split(), "experiment=smoke", f"hydra.run.dir={tmp_path}/bad",
             cwd=tmp_path)
     assert r.returncode == rc
     for w in words:
@@ -251,7 +253,9 @@ def test_highway_smoke_runs_match_pinned(runs, algo):
 def test_ldpd_batched_smoke_run_matches_pinned(tmp_path):
     args = (PINNED / "ldpd_batched2_s2m" / "command.txt").read_text().split()[4:]
     assert args[0] == "algo=ldpd"
-    assert_matches_pinned(train(tmp_path, "ldpd", *args), "ldpd_batched2_s2m")
+    # pinned when evaluations ran on highway-env (batched evaluation agrees to ~1e-16: below)
+    assert_matches_pinned(train(tmp_path, "ldpd", *args, "eval.backend=highway"),
+                          "ldpd_batched2_s2m")
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a GPU")

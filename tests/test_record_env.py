@@ -73,3 +73,33 @@ def test_recording_from_a_parallel_highway_batch(tmp_path):
         if bool(done[b, -1]):  # the episode ended in the rollout: its metrics were recorded
             assert infos[eid].steps == int(steps[b, -1]) == len(ep["frames"])
             assert ep["metrics"]["steps"] == int(steps[b, -1])
+
+
+def test_batched_evaluation_records_the_highway_episodes(tmp_path):
+    """Three seeds as one batch (batched backend) and one by one (highway-env): the same
+    episode files, frame for frame, and the same metrics (float64 on both)."""
+    def idle(td, _env):
+        td.set(("agents", "action"), torch.ones_like(td.get(("agents", "alive")), dtype=torch.int64))
+        return td
+
+    got = {}
+    for backend, n in (("highway", 1), ("batched", 3)):
+        env = make_env(2, "hard", num_envs=n, seed=0, backend=backend)
+        rec = RunRecorder(tmp_path / backend)
+        rec.start_run({"scenario": 2}, env.spec_road.to_dict())
+        metrics = run_episodes(env, idle, [7, 8, 9], recorder=rec, episode_offset=5)
+        rec.close()
+        got[backend] = (metrics, list_episodes(tmp_path / backend))
+    (mh, ih), (mb, ib) = got["highway"], got["batched"]
+    assert [i.episode for i in ib] == [i.episode for i in ih] == [5, 6, 7]
+    assert [m["seed"] for m in mb] == [7, 8, 9]
+    for a, b, xa, xb in zip(ih, ib, mh, mb):
+        assert (a.steps, a.outcome) == (b.steps, b.outcome)
+        assert xb["reward"] == xa["reward"] and xb["steps"] == xa["steps"]
+        fa = load_episode(tmp_path / "highway", a.episode)["frames"]
+        fb = load_episode(tmp_path / "batched", b.episode)["frames"]
+        assert len(fa) == len(fb) == a.steps
+        for u, v in zip(fa, fb):
+            np.testing.assert_array_equal(u["vehicles"]["id"], v["vehicles"]["id"])
+            np.testing.assert_allclose(u["vehicles"]["x"], v["vehicles"]["x"], rtol=0, atol=1e-9)
+            np.testing.assert_array_equal(u["agents"]["action"], v["agents"]["action"])

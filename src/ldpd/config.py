@@ -57,7 +57,9 @@ def conf_dir() -> Path:
 # ----------------------------------------------------------------------------------------------
 @dataclass
 class EnvConfig:
-    backend: str = "highway"
+    # batched: ldpd's exact simulator (ldpd.sim, the same episodes as highway-env, 1800/1800);
+    # highway: highway-env itself (its renderer, and for checking)
+    backend: str = "batched"
     num_envs: int = 1
     parallel: bool = True
     workers: int = 1  # batched backend: processes stepping the num_envs episodes
@@ -79,6 +81,7 @@ class EvalConfig:
     seeds: list = field(default_factory=lambda: list(range(0, 600, 20)))
     deterministic: bool = True
     interval_seed_offset: int = 100000  # evaluation during training uses other seeds
+    backend: Optional[str] = None  # highway | batched; None: the run's env.backend
 
 
 @dataclass
@@ -223,6 +226,10 @@ def check(cfg: Any) -> None:
     if cfg.env.backend not in ("highway", "batched"):
         raise ExperimentConfigError(
             f"env.backend={cfg.env.backend!r}: allowed values are highway, batched")
+    if cfg.eval.backend not in (None, "highway", "batched"):
+        raise ExperimentConfigError(
+            f"eval.backend={cfg.eval.backend!r}: allowed values are highway, batched (or null: "
+            "the run's env.backend)")
     if cfg.env.workers > 1 and cfg.env.backend != "batched":
         raise ExperimentConfigError(
             f"env.workers={cfg.env.workers}: splits env.backend=batched over processes; with "

@@ -24,7 +24,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 from ldpd.config import ExperimentConfigError, algo_config, check, conf_dir, register  # noqa: E402
 from ldpd.envs.config import ConfigError  # noqa: E402
-from ldpd.evaluation import run_episodes, run_episodes_batched, student_act, summarise  # noqa: E402
+from ldpd.evaluation import run_episodes, student_act, summarise  # noqa: E402
 from ldpd.record import RunRecorder  # noqa: E402
 from ldpd.teacher.llm import LLMSetupError  # noqa: E402
 from ldpd.teacher.transform import make_teacher  # noqa: E402
@@ -43,26 +43,31 @@ def _overridden(keys: tuple[str, ...]) -> bool:
 
 
 class TeacherDriver:
-    """The teacher drives every CAV; a slot without a usable answer cruises (IDLE). Its
-    ``reasoning(b)`` is what the recorder shows with each frame."""
+    """The teacher drives every CAV of every env of the batch (one ``decide_many``: an LLM gets
+    one concurrent round over all of them); a slot without a usable answer cruises (IDLE). Its
+    ``reasoning(b)`` is what the recorder shows with env b's frames."""
 
     def __init__(self, teacher):
         self.teacher = teacher
-        self._reasoning: list[str] | None = None
+        self._reasoning: list[list[str]] = []
 
     def reasoning(self, b: int = 0) -> list[str] | None:
-        return self._reasoning
+        return self._reasoning[b] if b < len(self._reasoning) else None
 
     def __call__(self, td, env):
-        d = self.teacher.decide(env.scenes([0])[0])
-        action = torch.as_tensor(d.action, dtype=torch.int64)
-        valid = torch.as_tensor(d.valid, dtype=torch.bool)
+        decisions = self.teacher.decide_many(env.scenes())
+        shape = td.get(ACTION_MASK).shape[:-1]  # [A] for one env, [B, A] for a batch
+        action = torch.stack([torch.as_tensor(d.action, dtype=torch.int64) for d in decisions])
+        valid = torch.stack([torch.as_tensor(d.valid, dtype=torch.bool) for d in decisions])
+        corrected = torch.stack([torch.as_tensor(d.corrected, dtype=torch.bool)
+                                 for d in decisions])
+        action, valid, corrected = (x.reshape(shape) for x in (action, valid, corrected))
         td.set(ACTION, torch.where(valid, action, torch.full_like(action, IDLE)))
         # what the recorder shows as the teacher's advice
         td.set(TEACHER_ACTION, action)
         td.set(TEACHER_VALID, valid)
-        td.set(TEACHER_CORRECTED, torch.as_tensor(d.corrected, dtype=torch.bool))
-        self._reasoning = list(d.reasoning)
+        td.set(TEACHER_CORRECTED, corrected)
+        self._reasoning = [list(d.reasoning) for d in decisions]
         return td
 
 
@@ -72,7 +77,8 @@ def random_act(seed: int):
 
     def act(td, env):
         mask = td.get(ACTION_MASK).float()
-        td.set(ACTION, torch.multinomial(mask, 1, generator=gen).squeeze(-1))
+        pick = torch.multinomial(mask.reshape(-1, mask.shape[-1]), 1, generator=gen)
+        td.set(ACTION, pick.reshape(mask.shape[:-1]))
         return td
 
     return act
@@ -95,6 +101,14 @@ def _llm_settings(cfg: DictConfig) -> None:
                          "teacher.api_base=http://127.0.0.1:8080/v1")
 
 
+def _eval_env(cfg: DictConfig, device):
+    """The batched backend plays every seed at once (one env per seed); highway one by one."""
+    if cfg.env.backend == "batched":
+        return build_env(cfg, len(cfg.eval.seeds), int(cfg.seed), backend="batched",
+                         device=device)
+    return build_env(cfg, 1, int(cfg.seed), backend="highway")
+
+
 def evaluate(cfg: DictConfig, run_dir: str) -> dict:
     if (cfg.checkpoint is None) == (cfg.driver is None):
         raise ValueError("give exactly one of checkpoint=PATH or driver=expert|llm")
@@ -112,11 +126,7 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         cfg.algo = algo_config(trained["algo"])
         check(cfg)
         device = resolve_device(str(cfg.device))
-        if cfg.env.backend == "batched":  # all seeds at once on the batched backend
-            env = build_env(cfg, len(cfg.eval.seeds), int(cfg.seed), backend="batched",
-                            device=device)
-        else:
-            env = build_env(cfg, 1, int(cfg.seed), backend="highway")
+        env = _eval_env(cfg, device)
         algo = build_students(cfg, env, device)
         algo.actor.load_state_dict(state["algo"]["actor"])
         act = student_act(algo.actor, bool(cfg.eval.deterministic), device)
@@ -132,7 +142,7 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         elif cfg.driver == "llm":
             _llm_settings(cfg)
         check(cfg)
-        env = build_env(cfg, 1, int(cfg.seed), backend="highway")
+        env = _eval_env(cfg, "cpu")
         if cfg.driver == "random":
             act = random_act(int(cfg.seed))
         else:
@@ -142,16 +152,6 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             act = TeacherDriver(teacher)
         name = f"driver_{cfg.driver}"
     recorder = None
-    if cfg.env.backend == "batched":
-        if cfg.checkpoint is None:
-            raise ValueError("env.backend=batched evaluates checkpoints only (drivers run on "
-                             "the highway backend)")
-        episodes = run_episodes_batched(env, act, list(cfg.eval.seeds))
-        result = {"algo": name, "scenario": int(cfg.scenario), "density": str(cfg.density),
-                  "seed": int(cfg.seed), "backend": "batched", **summarise(episodes), **extra}
-        write_json(os.path.join(run_dir, "eval.json"), result)
-        write_json(os.path.join(run_dir, "eval_episodes.json"), episodes)
-        return result
     if cfg.record.enabled:
         recorder = RunRecorder(run_dir)
         recorder.start_run(OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
@@ -160,7 +160,8 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
     if recorder is not None:
         recorder.close()
     result = {"algo": name, "scenario": int(cfg.scenario), "density": str(cfg.density),
-              "seed": int(cfg.seed), **summarise(episodes), **extra}
+              "seed": int(cfg.seed), "backend": str(cfg.env.backend), **summarise(episodes),
+              **extra}
     if teacher is not None:
         stats = teacher.stats_dict()
         # next to success: how much of the driving was the model's own answer

@@ -1,10 +1,11 @@
 """Evaluation as the paper does it: whole episodes on fixed seeds, metrics aggregated.
 
-``run_episodes`` drives a one-env backend (``ldpd.environment.make_env(num_envs=1)``) with any
-``act(td, env) -> td`` (a student policy, or a driver such as the teacher driving every CAV),
-records each episode to MCAP when given a recorder, and returns the env's per-episode metrics
-(``env.episode_end(0)``). A driver with a ``reasoning(b)`` method has its text recorded with
-each frame. ``summarise`` turns the metrics into the paper's numbers.
+``run_episodes`` drives an env of either backend with any ``act(td, env) -> td`` (a student
+policy, or a driver such as the teacher driving every CAV): one episode per env of the batch
+(the batched backend plays every seed of an evaluation point at once; a highway env one after
+the other), records each episode to MCAP when given a recorder, and returns the env's
+per-episode metrics (``env.episode_end(b)``). A driver with a ``reasoning(b)`` method has its
+text recorded with each frame. ``summarise`` turns the metrics into the paper's numbers.
 """
 
 from __future__ import annotations
@@ -39,32 +40,61 @@ def student_act(actor, deterministic: bool = True, device: str | torch.device = 
 
 def run_episodes(env, act: Act, seeds, recorder=None, phase: str = "eval",
                  episode_offset: int = 0, meta: dict | None = None) -> list[dict]:
-    """Play one episode per seed; returns each episode's metrics (``env.episode_end(0)``)."""
+    """Play one episode per seed, ``env.num_envs`` at a time (one on a highway env, every seed
+    of the point at once on a batched env of that size); returns each episode's metrics
+    (``env.episode_end(b)`` on its first done step, the same dict on both backends) in seed
+    order. With a recorder the episodes are written in seed order, as episode
+    ``episode_offset + k``: a batch's frames are kept per env until all of its episodes end."""
+    B = int(env.num_envs)
+    seeds = [int(s) for s in seeds]
+    out: list[dict] = []
+    for start in range(0, len(seeds), B):
+        chunk = seeds[start:start + B]
+        if len(chunk) != B:
+            raise ValueError(f"{len(seeds)} seeds do not fill batches of the env's {B} envs: "
+                             "build the evaluation env with as many envs as seeds")
+        out += _play(env, act, chunk, recorder, phase, episode_offset + start, meta)
+    return out
+
+
+def _play(env, act: Act, seeds: list[int], recorder, phase: str, offset: int,
+          meta: dict | None) -> list[dict]:
+    """One batch of episodes, one per env, from ``seeds``."""
     reasoning = getattr(act, "reasoning", None)
-    out = []
-    for k, seed in enumerate(seeds):
-        td = env.reset(TensorDict({EPISODE_SEED: torch.tensor([int(seed)])}, []))
-        recording = False
+    shape = tuple(env.batch_size)  # () for one highway env, (B,) for a batched env
+    B = len(seeds)
+    td = env.reset(TensorDict({EPISODE_SEED: torch.tensor(seeds).reshape(*shape, 1)
+                               if shape else torch.tensor(seeds)}, shape))
+    counts = env.counts(list(range(B))) if recorder is not None else None
+    frames: list[list[dict]] = [[] for _ in range(B)]
+    out: list[dict | None] = [None] * B
+    while any(o is None for o in out):
+        td = act(td, env)
+        td = env.step(td)
+        done = td.get(("next", DONE)).reshape(-1)
         if recorder is not None:
-            n_cav, n_hv = env.counts([0])
-            recording = recorder.start_episode(
-                episode_offset + k, {"seed": int(seed), "phase": phase, "scenario": env.scenario,
-                                     "density": env.density, "n_cav": int(n_cav[0]),
-                                     "n_hv": int(n_hv[0]), **(meta or {})})
-        while True:
-            td = act(td, env)
-            td = env.step(td)
-            if recording:
-                recorder.log_step(make_frame(env.scenes([0])[0], td, td.get(("next", *REWARD)),
-                                             reasoning(0) if reasoning is not None else None))
-            if bool(td.get(("next", DONE))):
-                break
-            td = step_mdp(td)
-        metrics = env.episode_end(0)
-        metrics["seed"] = int(seed)
-        if recording:
-            recorder.end_episode(metrics)
-        out.append(metrics)
+            scenes = env.scenes([b for b in range(B) if out[b] is None])
+            live = [b for b in range(B) if out[b] is None]
+            reward = td.get(("next", *REWARD))
+            for b, scene in zip(live, scenes):
+                tb, rb = (td[b], reward[b]) if shape else (td, reward)
+                frames[b].append(make_frame(scene, tb, rb,
+                                            reasoning(b) if reasoning is not None else None))
+        for b in done.nonzero().reshape(-1).tolist():
+            if out[b] is None:  # later steps of a finished env of the batch are ignored
+                out[b] = {**env.episode_end(b), "seed": seeds[b]}
+        if not shape and out[0] is not None:
+            break
+        td = step_mdp(td)
+    if recorder is not None:
+        for b in range(B):
+            info = {"seed": seeds[b], "phase": phase, "scenario": env.scenario,
+                    "density": env.density, "n_cav": int(counts[0][b]),
+                    "n_hv": int(counts[1][b]), **(meta or {})}
+            if recorder.start_episode(offset + b, info):
+                for frame in frames[b]:
+                    recorder.log_step(frame)
+                recorder.end_episode(out[b])
     return out
 
 
@@ -85,22 +115,3 @@ def summarise(episodes: list[dict]) -> dict:
         "avg_speed": _nanmean([e["avg_speed"] for e in episodes]),
         "avg_pet": float(np.mean(pets)) if pets else float("nan"),
     }
-
-
-def run_episodes_batched(env, act: Act, seeds) -> list[dict]:
-    """The same protocol on the batched backend: every seed is one env of the batch, all played
-    at once; each env's metrics are taken on its first done step (later steps are ignored)."""
-    B = env.batch_size[0]
-    if B != len(seeds):
-        raise ValueError(f"the batched env has {B} envs for {len(seeds)} seeds")
-    td = env.reset(TensorDict({EPISODE_SEED: torch.as_tensor(list(seeds)).reshape(B, 1)}, [B]))
-    out: list[dict | None] = [None] * B
-    while any(o is None for o in out):
-        td = act(td, env)
-        td = env.step(td)
-        done = td.get(("next", DONE)).reshape(-1)
-        for b in done.nonzero().reshape(-1).tolist():
-            if out[b] is None:  # the env's own end-of-episode dict, as on the highway backend
-                out[b] = {**env.episode_end(b), "seed": int(seeds[b])}
-        td = step_mdp(td)
-    return out

@@ -172,8 +172,11 @@ class Trainer:
         self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), teacher,
                              record=record, device=self.device)
         self.algo = build_students(cfg, self.env, self.device)
-        # Evaluation is the paper's protocol on the highway-env backend, whatever trains.
-        self.eval_env = build_env(cfg, 1, int(cfg.seed) + 1, backend="highway")
+        # Evaluation is the paper's protocol (whole episodes on fixed seeds) on eval.backend
+        # (default: the run's backend); the batched backend plays a point's episodes at once.
+        self.eval_backend = str(cfg.eval.backend or cfg.env.backend)
+        self._eval_envs: dict[int, object] = {}
+        self.eval_env = self._eval_env(1)
         self.episode = 0
         self.frames = 0
         self.wall_offset = 0.0
@@ -247,8 +250,16 @@ class Trainer:
             return 0.0
         return kl_weight(self.episode, self.cfg.teaching.lambda0, int(self.cfg.teaching.episodes))
 
+    def _eval_env(self, n: int):
+        """The evaluation env for ``n`` seeds at once (highway: one env, seeds in turn)."""
+        n = n if self.eval_backend == "batched" else 1
+        if n not in self._eval_envs:
+            self._eval_envs[n] = build_env(self.cfg, n, int(self.cfg.seed) + 1,
+                                           backend=self.eval_backend, device=self.device)
+        return self._eval_envs[n]
+
     def evaluate(self, seeds, phase: str) -> tuple[dict, list[dict]]:
-        eps = run_episodes(self.eval_env, student_act(self.algo.actor,
+        eps = run_episodes(self._eval_env(len(seeds)), student_act(self.algo.actor,
                                                       bool(self.cfg.eval.deterministic),
                                                       self.device),
                            seeds, recorder=self.recorder, phase=phase,
@@ -409,7 +420,7 @@ class Trainer:
         advice = teacher_transform(self.env)
         if advice is not None:
             advice.close()
-        for env in (self.env, self.eval_env):
+        for env in (self.env, *self._eval_envs.values()):
             try:
                 env.close()
             except Exception:  # noqa: BLE001 - closing is best effort at shutdown

@@ -42,8 +42,8 @@ from ldpd.teacher.transform import TeacherExecutor, TeacherTransform
 
 BACKENDS = ("highway", "batched")
 
-__all__ = ["BACKENDS", "ParallelMergeEnv", "SerialMergeEnv", "base_env", "make_env",
-           "make_policy", "teacher_transform"]
+__all__ = ["BACKENDS", "EnvGroup", "ParallelMergeEnv", "SerialMergeEnv", "base_env", "make_env",
+           "make_policy", "record_transform", "teacher_transform"]
 
 
 class _HighwayBatch:
@@ -143,7 +143,8 @@ def make_backend(scenario: int = 1, density: str = "easy", num_envs: int = 1,
 def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: int | None = None,
              parallel: bool = True, device: str = "cpu", render_mode: str | None = None,
              record: dict | None = None, workers: int = 1, backend: str = "highway",
-             teacher=None, labels: str = "sync", **config_overrides):
+             teacher=None, labels: str = "sync", group_seeds: list[int] | None = None,
+             **config_overrides):
     """The env a run trains on: the backend, then the recorder and the teacher transforms.
 
     ``record={"run_dir", "train_every", "config", "episodes_per_file"}`` records every
@@ -151,20 +152,35 @@ def make_env(scenario: int = 1, density: str = "easy", num_envs: int = 1, seed: 
     ``teacher``: a ``ldpd.teacher.Teacher``; its advice is in every reset's and step's
     tensordict while ``TeacherTransform.active``; ``labels="async"`` labels in a background
     thread without holding the step (``TeacherTransform.fill``). A teacher reads every env's scene each step,
-    so the highway backend's envs then stay in this process (``parallel`` is ignored)."""
+    so the highway backend's envs then stay in this process (``parallel`` is ignored).
+
+    ``group_seeds`` (a population of runs in one batch, ``ldpd.population``): the batch is
+    ``len(group_seeds)`` groups of ``num_envs // len(group_seeds)`` envs, group g playing the
+    episodes of a run seeded ``group_seeds[g]``; ``teacher`` and ``record``'s ``run_dir`` and
+    ``config`` are then lists, one per group (a group without a teacher: None)."""
     parallel = bool(parallel) and teacher is None
     env = make_backend(scenario, density, num_envs, seed, parallel, device, render_mode,
                        workers, backend, **config_overrides)
+    size = None
+    if group_seeds is not None:
+        if backend != "batched" or workers != 1 or num_envs % len(group_seeds):
+            raise C.ConfigError(
+                f"a population of {len(group_seeds)} runs needs backend=batched, workers=1 and "
+                f"num_envs a multiple of the runs (got backend={backend!r}, workers={workers}, "
+                f"num_envs={num_envs})")
+        size = num_envs // len(group_seeds)
+        env.set_groups(group_seeds, size)
     transforms = []
     advice = None
     if teacher is not None:
         n_agents = env.observation_spec["agents", "alive"].shape[-1]
-        advice = TeacherTransform(teacher, n_agents, asynchronous=str(labels) == "async")
+        advice = TeacherTransform(teacher, n_agents, asynchronous=str(labels) == "async",
+                                  group_size=size)
     if record and record.get("train_every"):
         transforms.append(RecordTransform(
             record["run_dir"], record["train_every"], record.get("config", {}),
             record.get("episodes_per_file", 1),
-            reasoning=advice.reasoning if advice is not None else None))
+            reasoning=advice.reasoning if advice is not None else None, group_size=size))
     if advice is not None:
         transforms.append(advice)
     if not transforms:
@@ -177,20 +193,85 @@ def base_env(env):
     return env.base_env if isinstance(env, TransformedEnv) else env
 
 
-def teacher_transform(env) -> TeacherTransform | None:
+def _transform(env, cls):
     if not isinstance(env, TransformedEnv):
         return None
     t = env.transform
     for cand in (t if isinstance(t, Compose) else [t]):
-        if isinstance(cand, TeacherTransform):
+        if isinstance(cand, cls):
             return cand
     return None
 
 
-def make_policy(actor, env, execute: str = "teacher", shield=None) -> TensorDictModuleBase:
+def teacher_transform(env) -> TeacherTransform | None:
+    return _transform(env, TeacherTransform)
+
+
+def record_transform(env) -> RecordTransform | None:
+    return _transform(env, RecordTransform)
+
+
+class EnvGroup:
+    """Run ``index``'s part of a population's batch (``make_env(group_seeds=...)``): envs
+    ``[index * size, (index + 1) * size)`` through the per-env interface, numbered from 0 as
+    in the run's own env."""
+
+    def __init__(self, env, index: int, size: int):
+        self.env, self.index, self.size = base_env(env), int(index), int(size)
+        self.start = self.index * self.size
+
+    @property
+    def num_envs(self) -> int:
+        return self.size
+
+    def _ids(self, envs) -> list[int]:
+        return [self.start + int(e) for e in (range(self.size) if envs is None else envs)]
+
+    def scenes(self, envs=None) -> list:
+        return self.env.scenes(self._ids(envs))
+
+    def counts(self, envs=None):
+        return self.env.counts(self._ids(envs))
+
+    def episode_end(self, b: int = 0) -> dict:
+        return self.env.episode_end(self.start + int(b))
+
+    def set_seed(self, seed: int) -> None:
+        self.env.set_group_seed(self._ids(None), seed)
+
+    @property
+    def scenario(self):
+        return self.env.scenario
+
+    @property
+    def density(self):
+        return self.env.density
+
+    @property
+    def spec_road(self):
+        return self.env.spec_road
+
+
+class _GroupAdvice:
+    """A population run's view of the teacher transform: whether its group is being taught."""
+
+    def __init__(self, advice: TeacherTransform, index: int):
+        self.advice, self.index = advice, index
+
+    @property
+    def active(self) -> bool:
+        return self.advice.is_active(self.index)
+
+
+def make_policy(actor, env, execute: str = "teacher", shield=None,
+                group: EnvGroup | None = None) -> TensorDictModuleBase:
     """The collector's policy: the student ``actor`` itself, or, with a teacher on ``env`` or a
-    ``shield`` (a ``SafetyChecker`` for the students' own actions), a ``TeacherExecutor``."""
+    ``shield`` (a ``SafetyChecker`` for the students' own actions), a ``TeacherExecutor``;
+    with ``group``, the policy of that population run, over its envs of the batch."""
     advice = teacher_transform(env)
+    if group is not None and advice is not None:  # a population run: its group's teaching
+        advice = _GroupAdvice(advice, group.index) if advice.teachers[group.index] else None
     if advice is None and shield is None:
         return actor
-    return TeacherExecutor(actor, base_env(env), advice, execute=execute, shield=shield)
+    return TeacherExecutor(actor, base_env(env) if group is None else group, advice,
+                           execute=execute, shield=shield)

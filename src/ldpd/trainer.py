@@ -11,6 +11,7 @@ A run directory holds ``.hydra/``, ``metrics.csv``, ``eval.json``, ``checkpoints
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
@@ -22,10 +23,12 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import OmegaConf
+from tensordict.nn import TensorDictModuleBase
 from torchrl.collectors import Collector
 
 from ldpd.config import ExperimentConfigError, env_overrides
-from ldpd.environment import make_env, make_policy, teacher_transform
+from ldpd.environment import (base_env, make_env, make_policy, record_transform,
+                              teacher_transform)
 from ldpd.evaluation import run_episodes, student_act, summarise
 from ldpd.loggers import CSVLogger, Loggers, WandbLogger
 from ldpd.record import RunRecorder
@@ -71,7 +74,8 @@ def resolve_device(name: str) -> torch.device:
 
 
 def build_env(cfg, num_envs: int, seed: int, teacher=None, record: dict | None = None,
-              backend: str | None = None, device: torch.device | str = "cpu"):
+              backend: str | None = None, device: torch.device | str = "cpu",
+              group_seeds: list[int] | None = None):
     """The run's env from its config (``ldpd.environment.make_env`` does the building)."""
     backend = backend or cfg.env.backend
     # The teacher and the shield read every env's full scene: keep highway envs in this process.
@@ -83,6 +87,7 @@ def build_env(cfg, num_envs: int, seed: int, teacher=None, record: dict | None =
     return make_env(num_envs=num_envs, seed=seed, parallel=parallel, backend=backend,
                     record=record, workers=workers, teacher=teacher,
                     labels=str(cfg.teaching.labels) if teacher is not None else "sync",
+                    group_seeds=group_seeds,
                     device=str(device) if backend == "batched" else "cpu", **env_overrides(cfg))
 
 
@@ -126,7 +131,8 @@ def load_checkpoint(path: str | Path) -> dict:
 class Progress:
     """A tqdm bar on a terminal; plain log lines otherwise."""
 
-    def __init__(self, total: int, mode: str, initial: int = 0):
+    def __init__(self, total: int, mode: str, initial: int = 0, prefix: str = ""):
+        self.prefix = prefix  # a population's lines name their run
         self.mode = ("bar" if sys.stderr.isatty() else "log") if mode == "auto" else mode
         self.bar = None
         if self.mode == "bar":
@@ -141,36 +147,59 @@ class Progress:
 
     def line(self, text: str) -> None:
         if self.mode == "log":
-            log.info(text)
+            log.info(self.prefix + text)
         elif self.bar is not None:
-            self.bar.write(text)
+            self.bar.write(self.prefix + text)
 
     def close(self) -> None:
         if self.bar is not None:
             self.bar.close()
 
 
+def record_settings(cfg, run_dir: Path) -> dict | None:
+    """The training recorder's settings of a run (None: training episodes not recorded)."""
+    if not (cfg.record.enabled and int(cfg.record.train_every) > 0):
+        return None
+    return {"run_dir": str(run_dir), "train_every": int(cfg.record.train_every),
+            "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
+            "episodes_per_file": int(cfg.record.episodes_per_file)}
+
+
+def run_teacher(cfg):
+    """The run's teacher (None without one), with the model it talks to in the log."""
+    if cfg.teacher.kind == "none":
+        return None
+    log.info("teacher: model %s%s", cfg.teacher.model,
+             f" at {cfg.teacher.api_base}" if cfg.teacher.api_base else "")
+    return make_teacher(cfg.teacher, cfg.safety, int(cfg.seed))
+
+
 class Trainer:
-    def __init__(self, cfg, run_dir: Path):
+    """One run: its config, run directory, students, schedule, RNG streams, evaluations,
+    loggers, recorder and checkpoints. Alone (``Trainer(cfg, run_dir).train()``) it builds its
+    env; in a population (``ldpd.population``) it is handed ``shared``: its group of the
+    population's env (``ldpd.environment.EnvGroup``), its teacher, and its RNG streams as
+    they stood after its teacher was made, so everything it draws is what it would draw
+    alone."""
+
+    def __init__(self, cfg, run_dir: Path, shared: dict | None = None):
         self.cfg = cfg
         self.run_dir = Path(run_dir)
         (self.run_dir / "checkpoints").mkdir(parents=True, exist_ok=True)
-        seed_everything(int(cfg.seed), int(cfg.threads))
-        quiet_libraries()
         self.device = resolve_device(str(cfg.device))
         self.teacher_cfg = cfg.teacher if cfg.teacher.kind != "none" else None
-        record = None
-        if cfg.record.enabled and int(cfg.record.train_every) > 0:
-            record = {"run_dir": str(self.run_dir), "train_every": int(cfg.record.train_every),
-                      "config": OmegaConf.to_container(cfg, resolve=True, enum_to_str=True),
-                      "episodes_per_file": int(cfg.record.episodes_per_file)}
-        teacher = None
-        if self.teacher_cfg is not None:
-            teacher = make_teacher(self.teacher_cfg, cfg.safety, int(cfg.seed))
-            log.info("teacher: model %s%s", self.teacher_cfg.model,
-                     f" at {self.teacher_cfg.api_base}" if self.teacher_cfg.api_base else "")
-        self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), teacher,
-                             record=record, device=self.device)
+        if shared is None:
+            seed_everything(int(cfg.seed), int(cfg.threads))
+            quiet_libraries()
+            teacher = run_teacher(cfg)
+            self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), teacher,
+                                 record=record_settings(cfg, self.run_dir), device=self.device)
+            self.group = None
+            self.rng = None  # alone, the run owns the process's generators
+        else:
+            self.env, self.group = shared["env"], shared["group"]
+            self.rng = shared["rng"]
+            self.rng.load()
         self.algo = build_students(cfg, self.env, self.device)
         # Evaluation is the paper's protocol (whole episodes on fixed seeds) on eval.backend
         # (default: the run's backend); the batched backend plays a point's episodes at once.
@@ -192,6 +221,8 @@ class Trainer:
                                      name=self.run_dir.name, mode=cfg.logger.wandb_mode))
         self.loggers = Loggers(sinks)
         self.recorder = self._make_recorder()
+        if self.rng is not None:
+            self.rng.save()
 
     # ------------------------------------------------------------------ pieces
     def _config_dict(self) -> dict:
@@ -217,10 +248,10 @@ class Trainer:
         torch.set_rng_state(state["torch_rng"])
         np.random.set_state(state["numpy_rng"])
         # The env draws new episodes from a stream keyed on where the run stopped.
-        self.env.set_seed(int(self.cfg.seed) + 7919 * self.episode)
+        self._env_view().set_seed(int(self.cfg.seed) + 7919 * self.episode)
         src = resolve_checkpoint(path).parent.parent / "metrics.csv"
         dst = self.run_dir / "metrics.csv"
-        if src.exists() and src.resolve() != dst.resolve():
+        if src.exists():  # the rows up to the checkpoint (a kill may have left one more)
             lines = src.read_text().splitlines()
             keep = [lines[0]] + [l for l in lines[1:] if int(float(l.split(",")[0])) <= self.episode]
             dst.write_text("\n".join(keep) + "\n")
@@ -268,77 +299,87 @@ class Trainer:
         return summarise(eps), eps
 
     # ------------------------------------------------------------------ the loop
+    def streams(self):
+        """This run's random streams while it acts or learns (a no-op alone)."""
+        return contextlib.nullcontext() if self.rng is None else self.rng.active()
+
+    def _env_view(self):
+        """The per-env interface of this run's envs (the whole env when alone)."""
+        return base_env(self.env) if self.group is None else self.group
+
     def _policy(self):
         shield = None
         if self.cfg.safety.students:  # the students' own actions through the Safety Checker
             shield = make_safety_checker(self.cfg.safety, int(self.cfg.seed))
         return make_policy(self.algo.actor, self.env, execute=str(self.cfg.teaching.execute),
-                           shield=shield)
+                           shield=shield, group=self.group)
 
     def _set_teaching(self) -> None:
         t = teacher_transform(self.env)
         if t is not None:
-            t.active = self.kl_weight() > 0  # off after the teaching phase: no more LLM calls
+            on = self.kl_weight() > 0  # off after the teaching phase: no more LLM calls
+            if self.group is None:
+                t.active = on
+            else:
+                t.set_active(self.group.index, on)
 
     def train(self) -> dict:
-        cfg = self.cfg
-        total = int(cfg.train.episodes)
-        n_envs = int(cfg.env.num_envs)
+        return train_together([self])[0]
+
+    @property
+    def finished(self) -> bool:
+        return self.episode >= int(self.cfg.train.episodes)
+
+    def begin(self, progress: Progress) -> None:
+        self.progress = progress
         self._t0 = time.perf_counter()
-        progress = Progress(total, cfg.train.progress, initial=self.episode)
-        devices = {}
-        if self.device.type != "cpu":  # students on the GPU, the env wherever its backend runs
-            devices = {"policy_device": self.device, "env_device": self.env.device,
-                       "storing_device": self.device}
-        collector = Collector(self.env, self._policy(),
-                              frames_per_batch=n_envs * int(cfg.train.steps_per_batch),
-                              total_frames=-1, auto_register_policy_transforms=False, **devices)
-        next_eval = (self.episode // cfg.train.eval_every + 1) * cfg.train.eval_every
-        deadline = (self._t0 + 60 * cfg.train.max_minutes) if cfg.train.max_minutes else None
-        last_logs: dict = {}
-        sps_t, sps_frames = time.perf_counter(), self.frames
-        try:
-            if self.episode == 0:
-                self._eval_point(last_logs, 0.0, progress)
-            for batch in collector:
-                if self.episode >= total:
-                    break
-                w = self.kl_weight()  # the schedule at the start of this batch
-                done = batch.get(("next", DONE)).squeeze(-1)
-                finished = batch.get(("next", EPISODE))[done]
-                self.episode += int(done.sum())
-                self.frames += batch.numel()
-                self.recent += [{"reward": float(r), "success": float(s)} for r, s in
-                                zip(finished.get("reward").reshape(-1),
-                                    finished.get("success").reshape(-1))]
-                self.recent = self.recent[-50:]
-                steps = {}
-                if w > 0:  # teaching: more gradient steps per batch (see TeachingConfig)
-                    steps = {"epochs": max(int(cfg.algo.epochs), int(cfg.teaching.update_epochs)),
-                             "minibatches": max(int(cfg.algo.minibatches),
-                                                int(cfg.teaching.update_minibatches))}
-                    advice = teacher_transform(self.env)
-                    if advice is not None:  # asynchronous labels: what has arrived by now
-                        advice.fill(batch, float(cfg.teaching.label_wait_s))
-                last_logs = self.algo.update(batch, kl_weight=w, **steps)
-                if w > 0:
-                    self._teaching_line(progress)
-                self._set_teaching()
-                last_logs["kl_weight"] = w
-                collector.update_policy_weights_()
-                now = time.perf_counter()
-                sps = (self.frames - sps_frames) / max(now - sps_t, 1e-9)
-                progress.update(min(self.episode, total), {"SPS": f"{sps:.0f}"})
-                if self.episode >= next_eval or self.episode >= total:
-                    self._eval_point(last_logs, sps, progress)
-                    next_eval = (self.episode // cfg.train.eval_every + 1) * cfg.train.eval_every
-                    sps_t, sps_frames = time.perf_counter(), self.frames
-                if self.episode >= total or (deadline and time.perf_counter() > deadline):
-                    break
-        finally:
-            collector.shutdown()
-            progress.close()
-        if self.episode < total:  # stopped by max_minutes: resumable, no final evaluation
+        self.next_eval = (self.episode // self.cfg.train.eval_every + 1) * self.cfg.train.eval_every
+        self.last_logs: dict = {}
+        self.sps_t, self.sps_frames = time.perf_counter(), self.frames
+        if self.episode == 0:
+            self._eval_point(self.last_logs, 0.0, progress)
+
+    def learn(self, batch) -> None:
+        """This run's part of one collected batch: count its episodes, update the students
+        (with the teacher's share of the loss while teaching), evaluate when a point is due."""
+        cfg, progress = self.cfg, self.progress
+        total = int(cfg.train.episodes)
+        w = self.kl_weight()  # the schedule at the start of this batch
+        done = batch.get(("next", DONE)).squeeze(-1)
+        finished = batch.get(("next", EPISODE))[done]
+        self.episode += int(done.sum())
+        self.frames += batch.numel()
+        self.recent += [{"reward": float(r), "success": float(s)} for r, s in
+                        zip(finished.get("reward").reshape(-1),
+                            finished.get("success").reshape(-1))]
+        self.recent = self.recent[-50:]
+        steps = {}
+        if w > 0:  # teaching: more gradient steps per batch (see TeachingConfig)
+            steps = {"epochs": max(int(cfg.algo.epochs), int(cfg.teaching.update_epochs)),
+                     "minibatches": max(int(cfg.algo.minibatches),
+                                        int(cfg.teaching.update_minibatches))}
+            advice = teacher_transform(self.env)
+            if advice is not None:  # asynchronous labels: what has arrived by now
+                advice.fill(batch, float(cfg.teaching.label_wait_s))
+        logs = self.algo.update(batch, kl_weight=w, **steps)
+        if w > 0:
+            self._teaching_line(progress)
+        self._set_teaching()
+        logs["kl_weight"] = w
+        self.last_logs = logs
+        now = time.perf_counter()
+        sps = (self.frames - self.sps_frames) / max(now - self.sps_t, 1e-9)
+        progress.update(min(self.episode, total), {"SPS": f"{sps:.0f}"})
+        if self.episode >= self.next_eval or self.episode >= total:
+            self._eval_point(logs, sps, progress)
+            self.next_eval = (self.episode // cfg.train.eval_every + 1) * cfg.train.eval_every
+            self.sps_t, self.sps_frames = time.perf_counter(), self.frames
+
+    def end(self) -> dict:
+        """The final evaluation, or, when stopped early (``train.max_minutes``), a checkpoint
+        to resume from."""
+        self.progress.close()
+        if not self.finished:
             self.save("last")
             self.close()
             return {"stopped_at": self.episode}
@@ -375,7 +416,9 @@ class Trainer:
 
     def _teacher_stats(self) -> dict:
         t = teacher_transform(self.env)
-        return t.stats() if t is not None else {}
+        if t is None:
+            return {}
+        return t.stats() if self.group is None else t.stats(self.group.index)
 
     def _teaching_line(self, progress: Progress) -> None:
         """One line per batch while teaching: the teacher's requests, latency, fallbacks and
@@ -417,14 +460,107 @@ class Trainer:
         if self.recorder is not None:
             self.recorder.close()
         self.loggers.close()
-        advice = teacher_transform(self.env)
+        own = [] if self.group is not None else [self.env]  # a population closes its env
+        advice = teacher_transform(self.env) if own else None
         if advice is not None:
             advice.close()
-        for env in (self.env, *self._eval_envs.values()):
+        for env in (*own, *self._eval_envs.values()):
             try:
                 env.close()
             except Exception:  # noqa: BLE001 - closing is best effort at shutdown
                 pass
+
+
+class RNGStreams:
+    """A run's own random streams (torch's, CUDA's where used, numpy's global and Python's):
+    in a population each run draws from its own, so it draws what it would alone."""
+
+    def __init__(self):
+        self.save()
+
+    def save(self) -> None:
+        self.state = (torch.get_rng_state(), np.random.get_state(), random.getstate(),
+                      torch.cuda.get_rng_state_all() if torch.cuda.is_initialized() else None)
+
+    def load(self) -> None:
+        t, n, p, c = self.state
+        torch.set_rng_state(t)
+        np.random.set_state(n)
+        random.setstate(p)
+        if c is not None:
+            torch.cuda.set_rng_state_all(c)
+
+    @contextlib.contextmanager
+    def active(self):
+        self.load()
+        try:
+            yield
+        finally:
+            self.save()
+
+
+class PopulationPolicy(TensorDictModuleBase):
+    """The collector's policy for a population: run k's policy acts on its ``size`` envs of
+    the batch, in its own random streams."""
+
+    def __init__(self, trainers: list["Trainer"], size: int):
+        super().__init__()
+        self.trainers = trainers
+        self.policies = torch.nn.ModuleList([t._policy() for t in trainers])
+        self.size = int(size)
+        self.in_keys = list(self.policies[0].in_keys)
+        self.out_keys = list(self.policies[0].out_keys)
+
+    def forward(self, td):
+        n = self.size
+        parts = []
+        for k, (t, policy) in enumerate(zip(self.trainers, self.policies)):
+            with t.streams():
+                parts.append(policy(td[k * n:(k + 1) * n]))
+        return torch.cat(parts, 0)
+
+
+def train_together(trainers: list[Trainer]) -> list[dict]:
+    """The one training loop (module docstring), for one run or for a population of runs
+    sharing one env (``ldpd.population``): each batch is split by run, and every run learns
+    from its own part in its own random streams, exactly as it would alone."""
+    lead = trainers[0]
+    cfg = lead.cfg
+    K, n_envs = len(trainers), int(cfg.env.num_envs)
+    devices = {}
+    if lead.device.type != "cpu":  # students on the GPU, the env wherever its backend runs
+        devices = {"policy_device": lead.device, "env_device": lead.env.device,
+                   "storing_device": lead.device}
+    policy = lead._policy() if K == 1 else PopulationPolicy(trainers, n_envs)
+    collector = Collector(lead.env, policy,
+                          frames_per_batch=K * n_envs * int(cfg.train.steps_per_batch),
+                          total_frames=-1, auto_register_policy_transforms=False, **devices)
+    start = time.perf_counter()
+    deadline = (start + 60 * cfg.train.max_minutes) if cfg.train.max_minutes else None
+    try:
+        for t in trainers:  # after the collector's first reset, as the teacher counts it
+            mode = str(t.cfg.train.progress) if K == 1 else "log"
+            with t.streams():
+                t.begin(Progress(int(t.cfg.train.episodes), mode, initial=t.episode,
+                                 prefix="" if K == 1 else f"[{t.run_dir.name}] "))
+        for batch in collector:
+            for k, t in enumerate(trainers):
+                if not t.finished:
+                    with t.streams():
+                        t.learn(batch if K == 1 else batch[k * n_envs:(k + 1) * n_envs])
+                    rec = record_transform(lead.env) if K > 1 and t.finished else None
+                    if rec is not None:  # its envs go on stepping for the others
+                        rec.close_group(k)
+            collector.update_policy_weights_()
+            if all(t.finished for t in trainers) or (deadline and time.perf_counter() > deadline):
+                break
+    finally:
+        collector.shutdown()
+    results = []
+    for t in trainers:
+        with t.streams():
+            results.append(t.end())
+    return results
 
 
 def warn_fallbacks(rate: float, model: str) -> None:

@@ -26,15 +26,24 @@ from .frames import make_frame
 from .recorder import RunRecorder
 
 
+_CLOSED = object()  # the recorder slot of a finished population run's env
+
+
 def _cpu(td):
     return td if td.device is None or td.device.type == "cpu" else td.to("cpu")
 
 
 class RecordTransform(Transform):
+    """``run_dir`` and ``config``: one run's, or lists of them, one per group of
+    ``group_size`` envs (a population of runs in one batch): env b then records into its
+    run's directory as that run's env ``b % group_size``, exactly as the run alone would."""
+
     def __init__(self, run_dir, train_every: int, config: dict, episodes_per_file: int = 1,
-                 reasoning: Callable[[int], list[str] | None] | None = None):
+                 reasoning: Callable[[int], list[str] | None] | None = None,
+                 group_size: int | None = None):
         super().__init__(in_keys=[], out_keys=[])
         self.run_dir = run_dir
+        self.group_size = group_size
         self.train_every, self.config = int(train_every), config
         self.episodes_per_file = episodes_per_file
         self.reasoning = reasoning
@@ -46,10 +55,16 @@ class RecordTransform(Transform):
     def _base(self):
         return self.parent.base_env
 
+    def _local(self, b: int) -> tuple[int, int]:
+        """(group, the env's index in its run) of env ``b`` of the batch."""
+        return (0, b) if self.group_size is None else divmod(b, self.group_size)
+
     def _new_recorder(self, b: int, road: dict) -> RunRecorder:
-        rec = RunRecorder(self.run_dir, episodes_per_file=self.episodes_per_file,
-                          prefix=f"train{b}")
-        rec.start_run(self.config, road)
+        g, lb = self._local(b)
+        grouped = self.group_size is not None
+        rec = RunRecorder(self.run_dir[g] if grouped else self.run_dir,
+                          episodes_per_file=self.episodes_per_file, prefix=f"train{lb}")
+        rec.start_run(self.config[g] if grouped else self.config, road)
         return rec
 
     def _reset(self, tensordict, tensordict_reset):
@@ -64,6 +79,8 @@ class RecordTransform(Transform):
             envs = tensordict.get("_reset").reshape(-1).nonzero().reshape(-1).tolist()
         road = counts = None
         for b in envs:
+            if self.recorders[b] is _CLOSED:
+                continue
             self.episodes[b] += 1
             k = int(self.episodes[b])
             if self.recorders[b] is None:
@@ -74,8 +91,9 @@ class RecordTransform(Transform):
                 continue
             if counts is None:  # once per reset (under env.workers each is a message)
                 counts = base.counts()
-            self.recording[b] = self.recorders[b].start_episode((b + 1) * 1_000_000 + k, {
-                "phase": "train", "worker": b, "train_episode": k, "scenario": base.scenario,
+            lb = self._local(b)[1]
+            self.recording[b] = self.recorders[b].start_episode((lb + 1) * 1_000_000 + k, {
+                "phase": "train", "worker": lb, "train_episode": k, "scenario": base.scenario,
                 "density": base.density, "n_cav": int(counts[0][b]), "n_hv": int(counts[1][b])})
         return tensordict_reset
 
@@ -96,8 +114,21 @@ class RecordTransform(Transform):
                 self.recording[b] = False
         return next_tensordict
 
+    def close_group(self, group: int) -> None:
+        """Run ``group`` of a population has finished: close its recorders now (an episode in
+        progress stays incomplete, as when the run alone closes its env) and record no more
+        of its envs, though the population's env goes on stepping them."""
+        size = self.group_size
+        if size is None or self.recorders is None:
+            return
+        for b in range(group * size, (group + 1) * size):
+            if self.recorders[b] is not None:
+                self.recorders[b].close()
+            self.recorders[b] = _CLOSED
+            self.recording[b] = False
+
     def close(self):
         for b, rec in enumerate(self.recorders or []):
-            if rec is not None:
+            if rec is not None and rec is not _CLOSED:
                 rec.close()
                 self.recorders[b] = None

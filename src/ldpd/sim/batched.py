@@ -63,13 +63,15 @@ from . import xp as X
 ARRAY_BACKENDS = ("auto", "numpy", "torch")
 
 
-def episode_seed(seed: int, env_index, counter) -> np.ndarray:
-    """The counter-based episode seed of env ``env_index``'s ``counter``-th episode."""
+def episode_seed(seed, env_index, counter) -> np.ndarray:
+    """The counter-based episode seed of env ``env_index``'s ``counter``-th episode under env
+    seed ``seed`` (one seed, or one per env: a population's runs each have theirs)."""
     b = np.atleast_1d(np.asarray(env_index, dtype=np.int64))
     k = np.broadcast_to(np.asarray(counter, dtype=np.int64), b.shape)
-    return np.array([int(np.random.SeedSequence([int(seed), int(i), int(j)])
+    s = np.broadcast_to(np.asarray(seed, dtype=np.int64), b.shape)
+    return np.array([int(np.random.SeedSequence([int(e), int(i), int(j)])
                          .generate_state(1, np.uint32)[0]) & 0x7FFFFFFF
-                     for i, j in zip(b, k)], dtype=np.int64)
+                     for e, i, j in zip(s, b, k)], dtype=np.int64)
 
 
 def spawn(cfg: dict, spec, seed: int) -> dict:
@@ -205,7 +207,29 @@ class BatchedMergeEnv(BatchedEnvBase):
             self.x_hist = xp.full((B, T, N), np.nan)
             self.code_hist = xp.full((B, T, N), ABSENT, dtype=np.int8)
         self._last = None  # the last (observation, mask, state): see _outputs
+        # Each env's place in the seed scheme (set_groups: a population of runs in one batch).
+        self._env_seed = np.full(B, self._seed, dtype=np.int64)
+        self._env_index = np.arange(B, dtype=np.int64) + self.env_offset
         self._reset_envs(np.arange(B), None)
+
+    def set_groups(self, seeds, size: int) -> None:
+        """A population of runs in one batch: env ``g * size + b`` plays the episodes that env
+        ``b`` of a ``size``-env batch seeded ``seeds[g]`` plays, so each group of ``size``
+        envs is the env of one run, episode for episode. Respawns every env, as construction
+        does (its episode counters restart)."""
+        seeds = [int(s) for s in seeds]
+        if len(seeds) * int(size) != self.B:
+            raise ValueError(f"{len(seeds)} groups of {size} envs do not make a batch of {self.B}")
+        self._env_seed = np.repeat(np.asarray(seeds, dtype=np.int64), int(size))
+        self._env_index = np.tile(np.arange(int(size), dtype=np.int64), len(seeds))
+        self.counter[:] = 0
+        self._reset_envs(np.arange(self.B), None)
+
+    def set_group_seed(self, envs, seed: int) -> None:
+        """``set_seed`` for some envs only (one run of a population, on resume)."""
+        envs = np.asarray(envs, dtype=np.int64)
+        self._env_seed[envs] = new_seed(seed)
+        self.counter[envs] = 0
 
     def _empty_state(self, lt) -> P.SimState:
         B, N, A = self.B, self.n_per, self.n_agents
@@ -231,6 +255,7 @@ class BatchedMergeEnv(BatchedEnvBase):
     # ------------------------------------------------------------------ seeding and spawning
     def _set_seed(self, seed: int | None):
         self._seed = new_seed(seed)
+        self._env_seed[:] = self._seed
         self.counter[:] = 0
 
     def _reset_envs(self, envs: np.ndarray, seeds: np.ndarray | None) -> None:
@@ -239,7 +264,7 @@ class BatchedMergeEnv(BatchedEnvBase):
             return
         self._last = None  # those envs' cached outputs are stale now
         if seeds is None:
-            seeds = episode_seed(self._seed, envs + self.env_offset, self.counter[envs])
+            seeds = episode_seed(self._env_seed[envs], self._env_index[envs], self.counter[envs])
             self.counter[envs] += 1
         self.last_seed[envs] = seeds
         cfg, spec, lt = self.cfg, self.spec_road, self.st.lanes.h

@@ -57,19 +57,45 @@ EXECUTE = ("teacher", "student")
 
 
 class TeacherTransform(Transform):
-    def __init__(self, teacher, n_agents: int, asynchronous: bool = False):
+    """``teacher``: one teacher for every env of the batch, or a list of them, one per group
+    of ``group_size`` envs (a population of runs in one batch, ``ldpd.population``: run g's
+    teacher advises envs ``[g * group_size, (g + 1) * group_size)``, each group taught while
+    its run's schedule says so, ``set_active(g, on)``)."""
+
+    def __init__(self, teacher, n_agents: int, asynchronous: bool = False,
+                 group_size: int | None = None):
         super().__init__(in_keys=[], out_keys=list(TEACHER_KEYS.values()))
-        self.teacher = teacher
+        self.teachers = list(teacher) if isinstance(teacher, (list, tuple)) else [teacher]
+        self.teacher = self.teachers[0]
+        self.group_size = group_size
         self.n_agents = n_agents
-        self.active = True
+        self._active = [t is not None for t in self.teachers]  # a run without a teacher: never
         self.asynchronous = bool(asynchronous)
         self._last: dict | None = None
         self._reasoning: list = []
         self._pool: ThreadPoolExecutor | None = None
         self._jobs: dict[int, Future] = {}  # job number -> {env: TeacherDecision}
+        self._job_group: dict[int, int] = {}
         self._n_jobs = 0
         self._n_envs = 1
-        self.label_counts = {"labels_async": 0, "labels_late": 0}
+        self.label_counts = [{"labels_async": 0, "labels_late": 0} for _ in self.teachers]
+
+    @property
+    def active(self) -> bool:
+        return any(self._active)
+
+    @active.setter
+    def active(self, on: bool) -> None:
+        self._active = [bool(on) and t is not None for t in self.teachers]
+
+    def set_active(self, group: int, on: bool) -> None:
+        self._active[group] = bool(on) and self.teachers[group] is not None
+
+    def is_active(self, group: int = 0) -> bool:
+        return self._active[group]
+
+    def _group(self, b: int) -> int:
+        return 0 if self.group_size is None else b // self.group_size
 
     def reasoning(self, b: int) -> list[str] | None:
         """The teacher's text for env ``b``'s present state (None: no advice)."""
@@ -101,15 +127,18 @@ class TeacherTransform(Transform):
             self._reasoning[i] = None
             for k in flat:
                 flat[k][i] = neutral[k]
-        if self.active and envs:
-            scenes = self.parent.base_env.scenes(envs)  # copies: the env may step on meanwhile
+        for g, teacher in enumerate(self.teachers):
+            ask = [i for i in envs if self._active[g] and self._group(i) == g]
+            if not ask:
+                continue
+            scenes = self.parent.base_env.scenes(ask)  # copies: the env may step on meanwhile
             if self.asynchronous:
-                job = self._submit(envs, scenes)
+                job = self._submit(teacher, ask, scenes)
                 self._n_envs = n
-                for i in envs:
+                for i in ask:
                     flat["ticket"][i] = job * n + i
             else:
-                for i, d in zip(envs, self.teacher.decide_many(scenes)):
+                for i, d in zip(ask, teacher.decide_many(scenes)):
                     self._reasoning[i] = list(d.reasoning)
                     _write(flat, i, d)
         self._last = out
@@ -140,25 +169,30 @@ class TeacherTransform(Transform):
                                                      device=dev)
         return observation_spec
 
-    def stats(self) -> dict:
-        out = self.teacher.stats_dict()
+    def stats(self, group: int = 0) -> dict:
+        """The teacher's counters (of one group's teacher in a population)."""
+        if self.teachers[group] is None:
+            return {}
+        out = self.teachers[group].stats_dict()
         if self.asynchronous:
-            out.update({f"teacher/{k}": float(v) for k, v in self.label_counts.items()})
-            n = self.label_counts["labels_async"]
-            out["teacher/labels_late_rate"] = self.label_counts["labels_late"] / n if n else 0.0
+            counts = self.label_counts[group]
+            out.update({f"teacher/{k}": float(v) for k, v in counts.items()})
+            n = counts["labels_async"]
+            out["teacher/labels_late_rate"] = counts["labels_late"] / n if n else 0.0
         return out
 
     # ------------------------------------------------------------ asynchronous labels
-    def _submit(self, envs: list[int], scenes: list) -> int:
+    def _submit(self, teacher, envs: list[int], scenes: list) -> int:
         if self._pool is None:  # one thread: jobs run in order (the Safety Checker's noise stream)
             self._pool = ThreadPoolExecutor(1, thread_name_prefix="ldpd-labels")
         job = self._n_jobs
         self._n_jobs += 1
 
         def label():
-            return dict(zip(envs, self.teacher.decide_many(scenes)))
+            return dict(zip(envs, teacher.decide_many(scenes)))
 
         self._jobs[job] = self._pool.submit(label)
+        self._job_group[job] = self._group(envs[0])
         return job
 
     def fill(self, batch: TensorDictBase, wait_s: float = 0.0) -> int:
@@ -186,16 +220,22 @@ class TeacherTransform(Transform):
             fut = self._jobs.get(job)
             rows = (ticket == c).nonzero().reshape(-1)
             n_alive = int(alive[rows].sum())
-            self.label_counts["labels_async"] += n_alive
+            counts = self.label_counts[self._group(b)]
+            counts["labels_async"] += n_alive
             if fut is None or not fut.done() or fut.cancelled():
+                counts["labels_late"] += n_alive
                 late += n_alive
                 continue
             d = fut.result()[b]  # re-raises the teacher's error in the trainer's thread
             for r in rows.tolist():
                 _write(flat, r, d)
-        self.label_counts["labels_late"] += late
-        for j in [j for j in self._jobs if j <= jobs[-1]]:  # stale now: never wait for them
-            self._jobs.pop(j).cancel()
+        newest: dict[int, int] = {}  # per group in the batch: its newest job there
+        for c in codes:
+            job, b = divmod(c, n)
+            newest[self._group(b)] = max(job, newest.get(self._group(b), -1))
+        for j in [j for j in self._jobs if j <= newest.get(self._job_group[j], -1)]:
+            self._jobs.pop(j).cancel()  # stale now: never wait for them
+            self._job_group.pop(j)
         for k, v in flat.items():
             batch.set(TEACHER_KEYS[k], v.reshape(cols[k].shape).to(batch.get(TEACHER_KEYS[k]).device))
         return late
@@ -209,6 +249,7 @@ class TeacherTransform(Transform):
             self._pool.shutdown(wait=False, cancel_futures=True)
             self._pool = None
         self._jobs.clear()
+        self._job_group.clear()
 
 
 def _write(flat: dict, i: int, d) -> None:

@@ -1,0 +1,94 @@
+"""A population of runs in one process gives every run what it gets alone (ldpd.population)."""
+
+from __future__ import annotations
+
+import csv
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from ldpd.config import ExperimentConfigError, compose_config
+from ldpd.population import train_population
+from ldpd.record import list_episodes, load_episode
+from ldpd.trainer import Trainer
+
+BASE = ["experiment=smoke", "env.num_envs=2", "train.progress=none"]
+# timings, and the teacher's clocks, are the only columns that may differ
+TIMED = {"sps"}
+
+
+def _rows(d: Path) -> list[dict]:
+    with (d / "metrics.csv").open() as f:
+        return list(csv.DictReader(f))
+
+
+def _same_run(a: Path, b: Path) -> None:
+    assert (a / "eval.json").read_text() == (b / "eval.json").read_text()
+    ra, rb = _rows(a), _rows(b)
+    assert len(ra) == len(rb) == 3  # episodes 0, 3, 6
+    for x, y in zip(ra, rb):
+        assert x.keys() == y.keys()
+        for k in x:
+            if k in TIMED or k.endswith("_s") or "latency" in k:
+                continue
+            assert x[k] == y[k], (a.name, x["episode"], k)
+    ea, eb = list_episodes(a), list_episodes(b)  # MCAP: the same episodes, frame for frame
+    assert [(e.episode, e.steps, e.outcome) for e in ea] == [(e.episode, e.steps, e.outcome)
+                                                             for e in eb]
+    for e in ea:
+        fa, fb = load_episode(a, e.episode)["frames"], load_episode(b, e.episode)["frames"]
+        for u, v in zip(fa, fb):
+            np.testing.assert_array_equal(u["vehicles"]["x"], v["vehicles"]["x"])
+            np.testing.assert_array_equal(u["agents"]["action"], v["agents"]["action"])
+
+
+def test_a_population_of_every_algorithm_equals_the_runs_alone(tmp_path):
+    """Five runs in one env of 5 x 2 envs: MAA2C, MAPPO, MAACKTR, and LDPD on two seeds (the
+    teacher's schedule and its Safety Checker's noise per run): bit for bit as alone."""
+    runs = [("maa2c", 0), ("mappo", 2000), ("maacktr", 0), ("ldpd", 0), ("ldpd", 2021)]
+    cfgs = [compose_config(BASE + [f"algo={a}", f"seed={s}"]) for a, s in runs]
+    dirs = [tmp_path / f"pop_{a}_{s}" for a, s in runs]
+    results = train_population(cfgs, dirs)
+    for (a, s), d, r in zip(runs, dirs, results):
+        alone = tmp_path / f"alone_{a}_{s}"
+        got = Trainer(compose_config(BASE + [f"algo={a}", f"seed={s}"]), alone).train()
+        assert json.dumps(got, sort_keys=True) == json.dumps(r, sort_keys=True)  # NaN PET too
+        _same_run(d, alone)
+    assert json.loads((dirs[3] / "eval.json").read_text())["teacher_model"] == "ldpd_expert/v1"
+    # the two LDPD runs were taught with their own seeds: not the same run twice
+    assert _rows(dirs[3])[1]["train_reward"] != _rows(dirs[4])[1]["train_reward"]
+
+
+def test_runs_that_cannot_share_an_env_are_refused():
+    with pytest.raises(ExperimentConfigError, match="density"):
+        train_population([compose_config(BASE + ["density=easy"]),
+                          compose_config(BASE + ["density=hard"])], ["/tmp/x", "/tmp/y"])
+    with pytest.raises(ExperimentConfigError, match="env.backend=batched"):
+        train_population([compose_config(BASE + ["env.backend=highway"])] * 2, ["/tmp/x", "/tmp/y"])
+
+
+def test_the_population_launcher_runs_skips_and_resumes(tmp_path):
+    """hydra/launcher=population: each job's own run directory; run again, the finished runs
+    are skipped and a run cut short resumes from its checkpoint."""
+    sweep = tmp_path / "sweep"
+    cmd = [sys.executable, "-m", "ldpd.run", "-m", "experiment=smoke", "seed=0,1",
+           "env.num_envs=2", "hydra/launcher=population", f"hydra.sweep.dir={sweep}",
+           "train.progress=log"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    dirs = sorted(p for p in sweep.iterdir() if p.is_dir())
+    assert [p.name for p in dirs] == ["0_maa2c_s1_easy_seed0", "1_maa2c_s1_easy_seed1"]
+    for d in dirs:
+        assert (d / ".hydra" / "config.yaml").exists() and (d / "eval.json").exists()
+    assert "population of 2 runs" in r.stdout
+    first = (dirs[1] / "eval.json").read_text()
+    (dirs[1] / "eval.json").unlink()  # as if killed after its last checkpoint
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert "0_maa2c_s1_easy_seed0: finished before, skipped" in r.stdout
+    assert "resumed from" in r.stdout and "population of 1 run:" in r.stdout
+    assert json.loads((dirs[1] / "eval.json").read_text()) == json.loads(first)

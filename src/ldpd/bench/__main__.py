@@ -8,7 +8,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from . import SECTIONS  # noqa: E402
-from . import env, train, batched, teacher  # noqa: E402,F401,I001  (each registers its sections, in this order)
+from . import env, train, batched, teacher, population  # noqa: E402,F401,I001  (each registers its sections, in this order)
 
 
 def main(argv=None) -> None:
@@ -16,6 +16,8 @@ def main(argv=None) -> None:
     p.add_argument("--section", default=",".join(SECTIONS),
                    help=f"comma-separated, of: {', '.join(SECTIONS)}")
     p.add_argument("--steps", type=int, default=1500, help="decision steps per measurement")
+    p.add_argument("--population-k", default="1,12", help="population sizes (section population)")
+    p.add_argument("--episodes", type=int, default=160, help="episodes per run (section population)")
     args = p.parse_args(argv)
     for name in args.section.split(","):
         if name not in SECTIONS:

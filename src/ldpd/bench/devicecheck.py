@@ -103,6 +103,21 @@ def training(device: str, num_envs: int, episodes: int) -> list[dict]:
     return rows
 
 
+def population(device: str, ks: list[int], episodes: int) -> list[dict]:
+    """Frames/s of populations of K runs (``ldpd.bench.population``): on the CPU for K <= 12
+    (the baseline, first row), then on ``device``."""
+    from ldpd.bench.population import population_wall
+
+    rows = []
+    plan = [("cpu", k) for k in ks if k <= 12]
+    if device != "cpu":
+        plan += [(device, k) for k in ks]
+    for dev, k in plan:
+        wall, frames = population_wall(k, episodes, dev)
+        rows.append({"device": dev, "k": k, "frames_per_s": frames / wall, "wall_s": wall})
+    return rows
+
+
 def main(argv=None) -> None:
     p = argparse.ArgumentParser(prog="ldpd.bench.devicecheck")
     p.add_argument("--device", default="cuda")
@@ -110,6 +125,9 @@ def main(argv=None) -> None:
     p.add_argument("--steps", type=int, default=40)
     p.add_argument("--train-envs", type=int, default=64)
     p.add_argument("--train-episodes", type=int, default=256)
+    p.add_argument("--population-k", default="1,12,72",
+                   help="population sizes to time on the device (the CPU gets those <= 12)")
+    p.add_argument("--population-episodes", type=int, default=16)
     p.add_argument("--out", default="device_check.json")
     args = p.parse_args(argv)
     if args.device.startswith("cuda") and not torch.cuda.is_available():
@@ -138,8 +156,15 @@ def main(argv=None) -> None:
     for r in train:
         print(f"{'device=' + r['device']:<48}{r['frames_per_s']:>14.1f}"
               f"{r['frames_per_s'] / train[0]['frames_per_s']:>11.2f}")
+    pop = population(args.device, [int(k) for k in args.population_k.split(",") if k],
+                     args.population_episodes)
+    print(f"{'population (MAA2C, paper settings, 8 envs per run)':<48}{'frames/s':>14}"
+          f"{'x K=1 cpu':>11}")
+    for r in pop:
+        print(f"{'K=' + str(r['k']) + ', device=' + r['device']:<48}{r['frames_per_s']:>14.1f}"
+              f"{r['frames_per_s'] / pop[0]['frames_per_s']:>11.2f}")
     res = {"device": args.device, "device_name": name, "equality": eq, "speed": rows,
-           "training": train, "wall_s": time.perf_counter() - t0}
+           "training": train, "population": pop, "wall_s": time.perf_counter() - t0}
     with open(args.out, "w") as f:
         json.dump(res, f, indent=2)
     print(f"written {args.out} ({res['wall_s']:.0f} s)")

@@ -254,8 +254,9 @@ def test_ldpd_batched_smoke_run_matches_pinned(tmp_path):
     args = (PINNED / "ldpd_batched2_s2m" / "command.txt").read_text().split()[4:]
     assert args[0] == "algo=ldpd"
     # pinned when evaluations ran on highway-env (batched evaluation agrees to ~1e-16: below)
-    assert_matches_pinned(train(tmp_path, "ldpd", *args, "eval.backend=highway"),
-                          "ldpd_batched2_s2m")
+    # and one update per batch, as then (train.update_schedule=episode is the default now)
+    assert_matches_pinned(train(tmp_path, "ldpd", *args, "eval.backend=highway",
+                                "train.update_schedule=batch"), "ldpd_batched2_s2m")
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a GPU")

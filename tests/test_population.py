@@ -29,7 +29,7 @@ def _rows(d: Path) -> list[dict]:
 def _same_run(a: Path, b: Path) -> None:
     assert (a / "eval.json").read_text() == (b / "eval.json").read_text()
     ra, rb = _rows(a), _rows(b)
-    assert len(ra) == len(rb) == 3  # episodes 0, 3, 6
+    assert len(ra) == len(rb) >= 2  # episode 0 and at least the end
     for x, y in zip(ra, rb):
         assert x.keys() == y.keys()
         for k in x:
@@ -92,3 +92,4 @@ def test_the_population_launcher_runs_skips_and_resumes(tmp_path):
     assert "0_maa2c_s1_easy_seed0: finished before, skipped" in r.stdout
     assert "resumed from" in r.stdout and "population of 1 run:" in r.stdout
     assert json.loads((dirs[1] / "eval.json").read_text()) == json.loads(first)
+

@@ -70,6 +70,10 @@ class EnvConfig:
 class TrainConfig:
     episodes: int = 20000
     steps_per_batch: int = 100  # per env: on-policy batches of one episode
+    # episode: one update per env of the batch, on that env's steps_per_batch steps (the
+    # paper's A2C updates once per 100-step episode, at any env.num_envs); batch: one update
+    # on the whole batch (num_envs x fewer updates)
+    update_schedule: str = "episode"
     eval_every: int = 200
     eval_episodes: int = 3
     max_minutes: Optional[float] = None  # stop early (the run stays resumable)
@@ -218,6 +222,7 @@ def check(cfg: Any) -> None:
     if cfg.logger.kind not in LOGGERS:
         raise ExperimentConfigError(
             f"logger.kind={cfg.logger.kind!r}: allowed values are {', '.join(LOGGERS)}")
+    _choice("train.update_schedule", cfg.train.update_schedule, ("episode", "batch"))
     if cfg.train.progress not in ("auto", "bar", "log", "none"):
         raise ExperimentConfigError(
             f"train.progress={cfg.train.progress!r}: allowed values are auto, bar, log, none")

@@ -2,7 +2,8 @@
 
     for batch in Collector(env, policy):          # num_envs x steps_per_batch frames
         kl_weight = lambda(episode)                 # the teacher's share, 0 after teaching
-        logs = algorithm.update(batch, kl_weight)   # TorchRL loss + lambda * KL(teacher||student)
+        for part in batch.split(one env each):      # train.update_schedule=episode (batch: whole)
+            logs = algorithm.update(part, kl_weight)  # TorchRL loss + lambda * KL(teacher||student)
         every eval_every episodes: evaluate, metrics.csv row, checkpoints last/best
 
 A run directory holds ``.hydra/``, ``metrics.csv``, ``eval.json``, ``checkpoints/`` and
@@ -361,7 +362,12 @@ class Trainer:
             advice = teacher_transform(self.env)
             if advice is not None:  # asynchronous labels: what has arrived by now
                 advice.fill(batch, float(cfg.teaching.label_wait_s))
-        logs = self.algo.update(batch, kl_weight=w, **steps)
+        parts = [batch]
+        if cfg.train.update_schedule == "episode" and batch.ndim == 2 and batch.shape[0] > 1:
+            parts = [batch[b:b + 1] for b in range(batch.shape[0])]  # one update per env
+        per_part = [self.algo.update(part, kl_weight=w, **steps) for part in parts]
+        logs = {k: float(np.nanmean([p[k] for p in per_part if k in p]))
+                for k in per_part[-1]} if len(per_part) > 1 else per_part[0]
         if w > 0:
             self._teaching_line(progress)
         self._set_teaching()

@@ -1,0 +1,437 @@
+"""The paper's tables and training curves from run directories, next to the paper's numbers.
+
+    python -m ldpd.report RUN_DIR_OR_TREE... [--out results/report]
+
+Reads every run directory under the given paths: training runs (``ldpd.run``: ``eval.json``,
+``metrics.csv`` and the config in ``.hydra/config.yaml`` or ``config.yaml``) and evaluations
+(``ldpd.evaluate``: drivers, and checkpoints tested on another density). Writes to ``--out``:
+
+* ``REPORT.md``: Tables I-V in the paper's layout, each cell this platform's mean +- the 95%
+  interval over seeds (Student's t, n - 1 degrees of freedom), n, and the paper's number;
+* ``table1.csv`` ... ``table5.csv``: the same cells, one row each;
+* ``fig4_reward.png`` / ``fig4_success.png``: Fig. 4's six panels, the evaluation reward (and
+  success rate) against the training episode, per method: mean and 95% band over seeds.
+
+A method is the algorithm's name (``ldpd`` is the paper's "Ours") plus the settings that make it
+a variant (``VARIANT_KEYS``, e.g. ``ldpd[teaching.execute=student]``). A cell without runs says
+``missing``, never 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+SCENARIOS = (1, 2)
+DENSITIES = ("easy", "medium", "hard")
+METHODS = ("maa2c", "mappo", "maacktr", "ldpd")
+#: settings that make a run a variant of its method (default values are not named)
+VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0,
+                "teaching.episodes": 2000, "teaching.labels": "sync",
+                "train.update_schedule": "episode", "safety.students": False,
+                "teacher.model": "ldpd_expert/v1", "teacher.query": "every"}
+
+# ---------------------------------------------------------------------- the paper's numbers
+# Table I: success rate (%) by scenario, model, density
+PAPER_T1 = {
+    1: {"GPT-3.5": (91, 69, 23), "GPT-4o": (98, 82, 58), "DiLu": (96, 77, 60),
+        "Ours": (100, 96, 87)},
+    2: {"GPT-3.5": (92, 72, 31), "GPT-4o": (100, 78, 30), "DiLu": (99, 82, 34),
+        "Ours": (100, 81, 67)},
+}
+# Table II: (reward, collision, speed, PET) per (density, method, scenario)
+PAPER_T2 = {
+    ("easy", "maa2c"): {1: (67.52, 0.01, 28.14, 18.68), 2: (53.03, 0.02, 25.26, 19.97)},
+    ("easy", "mappo"): {1: (30.31, 0.17, 23.65, 13.29), 2: (58.63, 0.09, 28.79, 19.61)},
+    ("easy", "maacktr"): {1: (13.96, 0.27, 25.51, 11.08), 2: (-29.92, 0.51, 25.46, 7.97)},
+    ("easy", "ldpd"): {1: (80.44, 0.00, 27.14, 19.07), 2: (75.15, 0.00, 27.70, 17.67)},
+    ("medium", "maa2c"): {1: (16.85, 0.23, 23.96, 8.76), 2: (-1.58, 0.30, 25.17, 7.67)},
+    ("medium", "mappo"): {1: (47.68, 0.09, 21.76, 9.33), 2: (2.35, 0.34, 22.65, 12.59)},
+    ("medium", "maacktr"): {1: (0.07, 0.44, 23.48, 7.48), 2: (-14.99, 0.43, 25.64, 8.27)},
+    ("medium", "ldpd"): {1: (56.91, 0.04, 24.11, 7.16), 2: (35.97, 0.19, 26.07, 7.40)},
+    ("hard", "maa2c"): {1: (17.76, 0.30, 22.29, 7.01), 2: (-0.64, 0.53, 22.63, 4.37)},
+    ("hard", "mappo"): {1: (-37.03, 0.81, 25.29, 4.05), 2: (-35.55, 0.96, 22.66, 4.18)},
+    ("hard", "maacktr"): {1: (-12.47, 0.65, 20.65, 5.74), 2: (-25.11, 0.51, 25.50, 9.28)},
+    ("hard", "ldpd"): {1: (36.87, 0.13, 21.98, 5.88), 2: (14.33, 0.33, 23.11, 4.00)},
+}
+T2_METRICS = (("reward", "Evaluation Reward"), ("collision_rate", "Collision Rate"),
+              ("avg_speed", "Average Speed"), ("avg_pet", "Average PET"))
+# Table III: success (%) of the teacher and the students
+PAPER_T3 = {1: {"Teacher": (98, 82, 58), "Students": (100, 96, 87)},
+            2: {"Teacher": (100, 78, 30), "Students": (100, 81, 67)}}
+# Tables IV/V: cross-density tests of LDPD: (trained, applied) -> scenario -> (reward, collision)
+PAPER_T4 = {("hard", "easy"): {1: (62.66, 0.02), 2: (46.18, 0.13)},
+            ("hard", "medium"): {1: (51.16, 0.07), 2: (70.78, 0.00)},
+            ("medium", "easy"): {1: (69.31, 0.00), 2: (61.64, 0.02)}}
+
+# two-sided 95% Student t quantiles by degrees of freedom (1..30; beyond: normal)
+_T95 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179,
+        2.160, 2.145, 2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064,
+        2.060, 2.056, 2.052, 2.048, 2.045, 2.042)
+
+
+def mean_ci(values) -> tuple[float, float, int]:
+    """(mean, half-width of the 95% interval, n); the half-width is NaN for n = 1."""
+    v = np.asarray([x for x in values if x is not None and not math.isnan(x)], dtype=float)
+    n = int(v.size)
+    if n == 0:
+        return float("nan"), float("nan"), 0
+    if n == 1:
+        return float(v[0]), float("nan"), 1
+    t = _T95[n - 2] if n - 1 <= len(_T95) else 1.96
+    return float(v.mean()), float(t * v.std(ddof=1) / math.sqrt(n)), n
+
+
+# ---------------------------------------------------------------------- reading runs
+def _config(d: Path) -> dict | None:
+    import yaml
+
+    for p in (d / ".hydra" / "config.yaml", d / "config.yaml"):
+        if p.exists():
+            return yaml.safe_load(p.read_text())
+    return None
+
+
+def _get(cfg: dict, path: str):
+    v = cfg
+    for part in path.split("."):
+        if not isinstance(v, dict) or part not in v:
+            return None
+        v = v[part]
+    return v
+
+
+# what a config written before a key existed ran with (train.update_schedule: one update
+# per batch, which differs from the default only with env.num_envs > 1)
+LEGACY = {"train.update_schedule": lambda cfg: "batch" if (_get(cfg, "env.num_envs") or 1) > 1
+          else "episode"}
+
+
+def method_name(cfg: dict) -> str:
+    name = str(_get(cfg, "algo.name"))
+    extra = []
+    for key, default in VARIANT_KEYS.items():
+        if key.startswith(("teacher.", "teaching.")) and name != "ldpd":
+            continue  # the teacher's settings mean nothing without one
+        v = _get(cfg, key)
+        if v is None and key in LEGACY:
+            v = LEGACY[key](cfg)
+        if v is not None and v != default:
+            extra.append(f"{key}={v}")
+    return name + (f"[{','.join(extra)}]" if extra else "")
+
+
+def load_runs(paths) -> list[dict]:
+    """Every run directory (one with an eval.json) under ``paths``."""
+    runs = []
+    seen = set()
+    for root in map(Path, paths):
+        if not root.exists():
+            raise FileNotFoundError(f"{root}: no such run directory")
+        for ev in sorted(root.rglob("eval.json")):
+            d = ev.parent
+            if d.resolve() in seen:
+                continue
+            seen.add(d.resolve())
+            try:
+                result = json.loads(ev.read_text())
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{ev}: not JSON ({e})") from None
+            cfg = _config(d) or {}
+            kind = "train" if (d / "metrics.csv").exists() else "eval"
+            run = {"dir": d, "eval": result, "cfg": cfg, "kind": kind,
+                   "scenario": int(result.get("scenario", cfg.get("scenario", 0))),
+                   "density": str(result.get("density", cfg.get("density", ""))),
+                   "seed": result.get("seed", cfg.get("seed"))}
+            if kind == "train":
+                run["method"] = method_name(cfg) if cfg else str(result.get("algo"))
+                with (d / "metrics.csv").open() as f:
+                    run["curve"] = list(csv.DictReader(f))
+            else:
+                run["method"] = str(result.get("algo"))  # driver_expert, driver_llm, maa2c...
+            runs.append(run)
+    return runs
+
+
+# ---------------------------------------------------------------------- cells
+def _fmt(m: float, ci: float, n: int, pct: bool = False, digits: int = 2) -> str:
+    if n == 0:
+        return "missing"
+    if pct:  # a rate as a percentage
+        return f"{100 * m:.0f}%" + (f" ± {100 * ci:.0f}" if n > 1 else "") + f" (n={n})"
+    return f"{m:.{digits}f}" + (f" ± {ci:.{digits}f}" if n > 1 else "") + f" (n={n})"
+
+
+def _cell(runs, key: str, pct: bool = False) -> tuple[str, tuple[float, float, int]]:
+    stats = mean_ci([r["eval"].get(key) for r in runs])
+    return _fmt(*stats, pct=pct), stats
+
+
+def _select(runs, **kw) -> list[dict]:
+    return [r for r in runs if all(r.get(k) == v for k, v in kw.items())]
+
+
+def table2(runs) -> tuple[list[str], list[dict]]:
+    train = [r for r in runs if r["kind"] == "train"]
+    # every method and variant present (a variant: the settings in brackets; the paper's
+    # number is its method's)
+    methods = sorted({r["method"] for r in train},
+                     key=lambda m: (METHODS.index(m.split("[")[0]) if m.split("[")[0] in METHODS
+                                    else 9, m))
+    for m in METHODS:
+        if m not in methods:
+            methods.append(m)
+    lines = ["| Difficulty | Model | " + " | ".join(f"{label} Sce-{s}" for _, label in T2_METRICS
+                                                for s in SCENARIOS) + " |",
+             "|---|---|" + "---|" * (len(T2_METRICS) * 2)]
+    rows = []
+    for d in DENSITIES:
+        for m in methods:
+            cells = []
+            for key, _ in T2_METRICS:
+                for s in SCENARIOS:
+                    sel = _select(train, method=m, scenario=s, density=d)
+                    text, (mean, ci, n) = _cell(sel, key)
+                    paper = PAPER_T2.get((d, m.split("[")[0]), {}).get(s)
+                    p = paper[[k for k, _ in T2_METRICS].index(key)] if paper else None
+                    cells.append(f"{text} / {p:.2f}" if p is not None else text)
+                    rows.append({"table": 2, "density": d, "method": m, "scenario": s,
+                                 "metric": key, "mean": mean, "ci95": ci, "n": n, "paper": p})
+            if all(c.startswith("missing") for c in cells) and m not in METHODS:
+                continue  # a variant without runs at this density
+            lines.append(f"| {d} | {'Ours (ldpd)' if m == 'ldpd' else m} | " + " | ".join(cells) + " |")
+    return lines, rows
+
+
+def _success_rows(label: str, sel_by_density, paper: tuple | None, s: int, table: int):
+    cells, rows = [], []
+    for i, d in enumerate(DENSITIES):
+        sel = sel_by_density(d)
+        mean, ci, n = mean_ci([r["eval"].get("success_rate") for r in sel])
+        text = _fmt(mean, ci, n, pct=True)
+        p = paper[i] if paper else None
+        cells.append(f"{text} / {p}%" if p is not None else text)
+        rows.append({"table": table, "scenario": s, "model": label, "density": d,
+                     "mean": mean, "ci95": ci, "n": n, "paper": p})
+    return cells, rows
+
+
+def table1(runs) -> tuple[list[str], list[dict]]:
+    """Success rates: LLM drivers by model name, the expert, DiLu, the LDPD students."""
+    lines = ["| Scenario | Model | Easy | Medium | Hard |", "|---|---|---|---|---|"]
+    rows = []
+    evals = [r for r in runs if r["kind"] == "eval"]
+    models = sorted({str(r["eval"].get("model")) for r in evals if r["method"] == "driver_llm"})
+    for s in SCENARIOS:
+        entries = [(f"LLM driver {m}", lambda d, m=m: [r for r in evals if r["method"] ==
+                                                       "driver_llm" and r["eval"].get("model")
+                                                       == m and r["scenario"] == s and
+                                                       r["density"] == d], None)
+                   for m in models]
+        entries += [("GPT-3.5 (paper)", lambda d: [], PAPER_T1[s]["GPT-3.5"]),
+                    ("GPT-4o (paper)", lambda d: [], PAPER_T1[s]["GPT-4o"]),
+                    ("offline expert (driver=expert)",
+                     lambda d: _select(evals, method="driver_expert", scenario=s, density=d),
+                     None),
+                    ("DiLu-style (driver=dilu)",
+                     lambda d: _select(evals, method="driver_dilu", scenario=s, density=d),
+                     PAPER_T1[s]["DiLu"]),
+                    ("Ours: LDPD students",
+                     lambda d: _select(runs, method="ldpd", kind="train", scenario=s, density=d),
+                     PAPER_T1[s]["Ours"])]
+        for label, sel, paper in entries:
+            cells, rs = _success_rows(label, sel, paper, s, 1)
+            rows += rs
+            lines.append(f"| {s} | {label} | " + " | ".join(cells) + " |")
+    return lines, rows
+
+
+def table3(runs) -> tuple[list[str], list[dict]]:
+    lines = ["| Scenario | Role | Easy | Medium | Hard |", "|---|---|---|---|---|"]
+    rows = []
+    evals = [r for r in runs if r["kind"] == "eval"]
+    for s in SCENARIOS:
+        for label, sel, paper in (
+                ("Teacher (driver=expert)",
+                 lambda d: _select(evals, method="driver_expert", scenario=s, density=d),
+                 PAPER_T3[s]["Teacher"]),
+                ("Students (ldpd)",
+                 lambda d: _select(runs, method="ldpd", kind="train", scenario=s, density=d),
+                 PAPER_T3[s]["Students"])):
+            cells, rs = _success_rows(label, sel, paper, s, 3)
+            rows += rs
+            lines.append(f"| {s} | {label} | " + " | ".join(cells) + " |")
+    return lines, rows
+
+
+def table4(runs) -> tuple[list[str], list[dict]]:
+    """Cross-density tests: LDPD checkpoints evaluated on another density (ldpd.evaluate)."""
+    lines = ["| Original level | Applied level | Reward Sce-1 | Reward Sce-2 | Collision Sce-1 | "
+             "Collision Sce-2 |", "|---|---|---|---|---|---|"]
+    rows = []
+    cross = [r for r in runs if r["kind"] == "eval" and "trained_on" in r["eval"]
+             and r["method"] == "ldpd"]
+    for (orig, applied), paper in PAPER_T4.items():
+        cells = []
+        for key, idx in (("reward", 0), ("collision_rate", 1)):
+            for s in SCENARIOS:
+                sel = [r for r in cross if r["scenario"] == s and r["density"] == applied
+                       and r["eval"]["trained_on"].get("density") == orig]
+                text, (mean, ci, n) = _cell(sel, key)
+                p = paper[s][idx]
+                cells.append(f"{text} / {p:.2f}")
+                rows.append({"table": 4, "trained": orig, "applied": applied, "scenario": s,
+                             "metric": key, "mean": mean, "ci95": ci, "n": n, "paper": p})
+        lines.append(f"| {orig} | {applied} | " + " | ".join(cells) + " |")
+    return lines, rows
+
+
+# ---------------------------------------------------------------------- curves
+def _smooth(y: np.ndarray, window: int) -> np.ndarray:
+    """Trailing mean over ``window`` evaluation points (3 episodes each: one point is noise)."""
+    if window <= 1 or y.size == 0:
+        return y
+    c = np.cumsum(np.insert(np.nan_to_num(y), 0, 0.0))
+    n = np.minimum(np.arange(1, y.size + 1), window)
+    return (c[1:] - c[np.maximum(np.arange(1, y.size + 1) - window, 0)]) / n
+
+
+def curves(runs, out: Path, key: str = "eval_reward", window: int = 10) -> Path | None:
+    """Fig. 4: six panels (scenario x density), ``key`` against the training episode per
+    method, mean and 95% band over seeds (each seed's curve smoothed over ``window``
+    evaluation points, then interpolated onto one grid)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker  # noqa: F401  (matplotlib.ticker below)
+
+    train = [r for r in runs if r["kind"] == "train" and r.get("curve")]
+    if not train:
+        return None
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8), sharex=False)
+    for i, s in enumerate(SCENARIOS):
+        for j, d in enumerate(DENSITIES):
+            ax = axes[i][j]
+            sel = _select(train, scenario=s, density=d)
+            for m in sorted({r["method"] for r in sel}):
+                rs = [r for r in sel if r["method"] == m]
+                xs = [np.array([float(row["episode"]) for row in r["curve"]]) for r in rs]
+                ys = [np.array([float(row[key]) if row.get(key) not in (None, "") else np.nan
+                                for row in r["curve"]]) for r in rs]
+                end = min(x[-1] for x in xs)
+                grid = np.linspace(0, end, max(2, min(len(x) for x in xs)))
+                stack = np.stack([np.interp(grid, x, _smooth(y, window)) for x, y in zip(xs, ys)])
+                mean = stack.mean(0)
+                ax.plot(grid, mean, label=f"{m} (n={len(rs)})")
+                if len(rs) > 1:
+                    n = len(rs)
+                    half = _T95[n - 2] * stack.std(0, ddof=1) / math.sqrt(n)
+                    ax.fill_between(grid, mean - half, mean + half, alpha=0.2)
+            ax.set_title(f"scenario {s}, {d}")
+            if sel:
+                ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(
+                    lambda v, _: f"{v / 1000:.0f}k" if v else "0"))
+            ax.set_xlabel(f"training episode (mean of the last {window} points)")
+            ax.set_ylabel(key.replace("_", " "))
+            if sel:
+                ax.legend(fontsize=7)
+            else:
+                ax.text(0.5, 0.5, "missing", ha="center", va="center", transform=ax.transAxes)
+    fig.tight_layout()
+    path = out / f"fig4_{key.replace('eval_', '').replace('_rate', '')}.png"
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
+def early_and_final(runs) -> tuple[list[str], list[dict]]:
+    """Per method and cell: the mean evaluation reward over episodes 0-4 000 (the paper's
+    early exploration) and the final 30-seed reward, mean and 95% interval over seeds."""
+    lines = ["| Scenario | Density | Method | mean eval reward, episodes 0-4 000 | final reward "
+             "(30 seeds) | final success | seeds |", "|---|---|---|---|---|---|---|"]
+    rows = []
+    train = [r for r in runs if r["kind"] == "train"]
+    for s in SCENARIOS:
+        for d in DENSITIES:
+            for m in sorted({r["method"] for r in _select(train, scenario=s, density=d)}):
+                rs = _select(train, scenario=s, density=d, method=m)
+                early = [float(np.mean([float(row["eval_reward"]) for row in r["curve"]
+                                        if float(row["episode"]) <= 4000])) for r in rs]
+                e = mean_ci(early)
+                f = mean_ci([r["eval"]["reward"] for r in rs])
+                sc = mean_ci([r["eval"]["success_rate"] for r in rs])
+                seeds = ",".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
+                lines.append(f"| {s} | {d} | {m} | {_fmt(*e)} | {_fmt(*f)} | "
+                             f"{_fmt(*sc, pct=True)} | {seeds} |")
+                rows.append({"scenario": s, "density": d, "method": m, "early_mean": e[0],
+                             "early_ci95": e[1], "final_mean": f[0], "final_ci95": f[1],
+                             "success_mean": sc[0], "n": f[2], "seeds": seeds})
+    return lines, rows
+
+
+def write_csv(path: Path, rows: list[dict]) -> None:
+    if not rows:
+        path.write_text("")
+        return
+    keys = list(dict.fromkeys(k for r in rows for k in r))
+    with path.open("w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+
+
+def report(paths, out: Path) -> Path:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = load_runs(paths)
+    parts = ["# Reproduction report", "",
+             f"{len(runs)} run directories: {sum(r['kind'] == 'train' for r in runs)} training "
+             f"runs, {sum(r['kind'] == 'eval' for r in runs)} evaluations. Each cell: this "
+             "platform's mean ± the 95% interval over seeds (n = seeds), then / the paper's "
+             "number. `missing`: no run for that cell.", ""]
+    for name, title, fn in (("table1", "Table I: success rate", table1),
+                            ("table2", "Table II: evaluation reward, collision rate, average "
+                                       "speed (m/s), average PET (s)", table2),
+                            ("table3", "Table III: teacher and students, success rate", table3),
+                            ("table4", "Tables IV-V: cross-density tests (LDPD)", table4),
+                            ("early", "Early exploration and final performance", early_and_final)):
+        lines, rows = fn(runs)
+        write_csv(out / f"{name}.csv", rows)
+        parts += [f"## {title}", "", *lines, ""]
+    for key in ("eval_reward", "success_rate"):
+        p = curves(runs, out, key)
+        if p is not None:
+            parts += [f"![{key}]({p.name})", ""]
+    parts += ["## Runs", "", "| directory | method | scenario | density | seed |",
+              "|---|---|---|---|---|"]
+    for r in sorted(runs, key=lambda r: (r["kind"], r["method"], r["scenario"], r["density"],
+                                         str(r["seed"]))):
+        parts.append(f"| {r['dir']} | {r['method']} | {r['scenario']} | {r['density']} | "
+                     f"{r['seed']} |")
+    path = out / "REPORT.md"
+    path.write_text("\n".join(parts) + "\n")
+    return path
+
+
+def main(argv=None) -> None:
+    p = argparse.ArgumentParser(prog="python -m ldpd.report", description=__doc__.split("\n")[0])
+    p.add_argument("paths", nargs="+", help="run directories, or folders holding them")
+    p.add_argument("--out", default="results/report")
+    args = p.parse_args(argv)
+    try:
+        path = report(args.paths, Path(args.out))
+    except (FileNotFoundError, ValueError) as e:
+        print(f"ldpd.report: error: {e}", file=sys.stderr)
+        sys.exit(2)
+    print(f"written {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,75 @@
+"""ldpd.report: the paper's tables from run directories, mean and 95% interval over seeds."""
+
+import csv
+import json
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from ldpd.report import mean_ci, report
+
+
+def _run(root, name, algo, seed, reward, success, scenario=1, density="easy", curve=None,
+         **cfg_extra):
+    d = root / name
+    d.mkdir(parents=True)
+    cfg = {"algo": {"name": algo}, "scenario": scenario, "density": density, "seed": seed,
+           "env": {"num_envs": 1}, "train": {"update_schedule": "episode"},
+           "teaching": {"execute": "teacher"}, **cfg_extra}
+    (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    (d / "eval.json").write_text(json.dumps({
+        "algo": algo, "scenario": scenario, "density": density, "seed": seed, "episodes": 30,
+        "reward": reward, "collision_rate": 1 - success, "success_rate": success,
+        "avg_speed": 20.0, "avg_pet": 5.0}))
+    with (d / "metrics.csv").open("w") as f:
+        w = csv.writer(f)
+        w.writerow(["episode", "eval_reward", "success_rate"])
+        for ep, r in (curve or [(0, -50.0), (4000, reward), (20000, reward)]):
+            w.writerow([ep, r, success])
+    return d
+
+
+def test_mean_and_95_interval_over_seeds():
+    m, ci, n = mean_ci([10.0, 20.0, 30.0])
+    assert (m, n) == (20.0, 3) and ci == pytest.approx(4.303 * 10.0 / 3 ** 0.5)
+    assert mean_ci([5.0])[2] == 1 and mean_ci([])[2] == 0
+
+
+def test_report_tables_cells_next_to_the_paper(tmp_path):
+    for s, r in ((0, 10.0), (2000, 20.0), (2021, 30.0)):
+        _run(tmp_path / "runs", f"maa2c_{s}", "maa2c", s, r, 0.9)
+        _run(tmp_path / "runs", f"ldpd_{s}", "ldpd", s, r + 50, 1.0)
+    _run(tmp_path / "runs", "ldpd_student", "ldpd", 0, 99.0, 1.0,
+         teaching={"execute": "student"})
+    ev = tmp_path / "runs" / "expert_s1_easy"
+    ev.mkdir()
+    (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
+                                              "density": "easy", "seed": 0, "reward": 40.0,
+                                              "success_rate": 0.96, "collision_rate": 0.04}))
+    out = tmp_path / "report"
+    path = report([tmp_path / "runs"], out)
+    text = path.read_text()
+    # Table II, MAA2C scenario 1 easy: mean 20, t(2) interval 24.84, 3 seeds, the paper's 67.52
+    assert "| easy | maa2c | 20.00 ± 24.84 (n=3) / 67.52 | missing / 53.03 |" in text
+    assert "| easy | Ours (ldpd) | 70.00 ± 24.84 (n=3) / 80.44 |" in text
+    assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in text  # a variant row
+    assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
+    assert "| 1 | Students (ldpd) | 100% ± 0 (n=3) / 100% |" in text
+    rows = list(csv.DictReader((out / "table2.csv").open()))
+    cell = [r for r in rows if r["method"] == "maa2c" and r["scenario"] == "1"
+            and r["density"] == "easy" and r["metric"] == "reward"][0]
+    assert float(cell["mean"]) == 20.0 and cell["n"] == "3" and float(cell["paper"]) == 67.52
+    missing = [r for r in rows if r["method"] == "mappo" and r["metric"] == "reward"]
+    assert all(r["n"] == "0" and r["mean"] == "nan" for r in missing)  # missing, never 0
+    # early exploration: episodes 0-4 000 of the curve, (-50 + r) / 2 per seed
+    assert "| 1 | easy | maa2c | -15.00 ± 12.42 (n=3) |" in text  # -20, -15, -10
+    for png in ("fig4_reward.png", "fig4_success.png"):
+        assert (out / png).stat().st_size > 10_000
+
+
+def test_report_cli_bad_path_is_one_line(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "ldpd.report", str(tmp_path / "nope"),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 2 and "nope" in r.stderr and "Traceback" not in r.stderr

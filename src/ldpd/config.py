@@ -37,6 +37,7 @@ from ldpd.students.config import (ALGORITHMS, AlgoConfig, KFACConfig, LDPDConfig
 from ldpd.teacher.config import (USE_TOOLS, CacheMode, Execute, FollowUp, LABELS,  # noqa: F401
                                  SafetyConfig, TeacherConfig, TeacherKind, TeachingConfig,
                                  use_tools_value)
+from ldpd.dilu import DiLuConfig
 from ldpd.teacher.enhancer import EnhancerConfig
 from ldpd.teacher.expert import ExpertConfig
 
@@ -120,7 +121,8 @@ class Config:
     device: str = "cpu"
     resume: Optional[str] = None
     checkpoint: Optional[str] = None  # ldpd.evaluate
-    driver: Optional[str] = None  # ldpd.evaluate: expert | llm drives every CAV itself
+    driver: Optional[str] = None  # ldpd.evaluate: expert | llm | dilu | random drives every CAV
+    dilu: DiLuConfig = field(default_factory=DiLuConfig)  # ldpd.evaluate driver=dilu
     experiment: str = "paper"
 
 

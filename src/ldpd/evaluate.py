@@ -3,6 +3,7 @@
     python -m ldpd.evaluate checkpoint=RUN_DIR_OR_PT [scenario=.. density=..]
     python -m ldpd.evaluate driver=expert|llm scenario=2 density=hard
     python -m ldpd.evaluate driver=random            # the random-policy baseline
+    python -m ldpd.evaluate driver=dilu teacher.model=...   # DiLu-style: memory + reflection
 
 Without scenario/density on the command line a checkpoint is evaluated where it was trained;
 with them, elsewhere (the paper's cross-density table). Writes ``eval.json`` (and
@@ -14,6 +15,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
+from pathlib import Path
 
 os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 
@@ -23,6 +25,8 @@ from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
 from ldpd.config import ExperimentConfigError, algo_config, check, conf_dir, register  # noqa: E402
+from ldpd.dilu import DiLuConfig, DiLuDriver  # noqa: E402
+from ldpd.schema import nested_config  # noqa: E402
 from ldpd.envs.config import ConfigError  # noqa: E402
 from ldpd.evaluation import run_episodes, student_act, summarise  # noqa: E402
 from ldpd.record import RunRecorder  # noqa: E402
@@ -35,7 +39,7 @@ from ldpd.vocab import (ACTION, ACTION_MASK, IDLE, TEACHER_ACTION, TEACHER_CORRE
 
 register()
 log = logging.getLogger("ldpd")
-DRIVERS = ("expert", "llm", "random")
+DRIVERS = ("expert", "llm", "dilu", "random")
 
 
 def _overridden(keys: tuple[str, ...]) -> bool:
@@ -84,29 +88,35 @@ def random_act(seed: int):
     return act
 
 
-def _llm_settings(cfg: DictConfig) -> None:
+def _llm_settings(cfg: DictConfig, allow_expert: bool = False) -> None:
     """``driver=llm`` drives with the ``llm`` teacher's settings (conf/teacher/llm.yaml: timeout,
     cache, ...), under whatever ``teacher.*`` the command line set, and needs a real model."""
     given = {o.split("=", 1)[0].lstrip("+~").split(".", 1)[1]
              for o in HydraConfig.get().overrides.task
              if o.lstrip("+~").startswith("teacher.")}
-    if cfg.teacher.kind != "llm":
+    chosen = cfg.teacher.kind == "llm"  # teacher=llm: its settings are already there
+    if not chosen:
         defaults = OmegaConf.load(conf_dir() / "teacher" / "llm.yaml")
         for key, value in defaults.items():
             if key not in given:
                 cfg.teacher[key] = value
-    if str(cfg.teacher.model).split("/", 1)[0] == "ldpd_expert":
+        if allow_expert and "model" not in given:
+            cfg.teacher.model = "ldpd_expert/v1"  # DiLu without an API key: the offline expert
+    if str(cfg.teacher.model).split("/", 1)[0] == "ldpd_expert" and allow_expert:
+        cfg.teacher.engine = "react"  # through the planner, where the memory goes
+    elif str(cfg.teacher.model).split("/", 1)[0] == "ldpd_expert":
         raise ValueError(f"driver=llm with teacher.model={cfg.teacher.model}: that is the offline "
                          "expert (use driver=expert); give the LLM, e.g. teacher.model=openai/<name> "
                          "teacher.api_base=http://127.0.0.1:8080/v1")
 
 
 def _eval_env(cfg: DictConfig, device):
-    """The batched backend plays every seed at once (one env per seed); highway one by one."""
-    if cfg.env.backend == "batched":
+    """The batched backend plays every seed at once (one env per seed); highway one by one,
+    and so does DiLu (its memory grows from one episode to the next)."""
+    if cfg.env.backend == "batched" and cfg.driver != "dilu":
         return build_env(cfg, len(cfg.eval.seeds), int(cfg.seed), backend="batched",
                          device=device)
-    return build_env(cfg, 1, int(cfg.seed), backend="highway")
+    return build_env(cfg, 1, int(cfg.seed), backend=str(cfg.env.backend), device=device)
 
 
 def evaluate(cfg: DictConfig, run_dir: str) -> dict:
@@ -141,6 +151,9 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             cfg.teacher.kind, cfg.teacher.model = "expert", "ldpd_expert/v1"
         elif cfg.driver == "llm":
             _llm_settings(cfg)
+        elif cfg.driver == "dilu":  # any model, the offline expert too; no Safety Checker
+            _llm_settings(cfg, allow_expert=True)
+            cfg.safety.teacher = False
         check(cfg)
         env = _eval_env(cfg, "cpu")
         if cfg.driver == "random":
@@ -149,7 +162,10 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             teacher = make_teacher(cfg.teacher, cfg.safety, int(cfg.seed))
             log.info("driver: %s, model %s%s", cfg.driver, cfg.teacher.model,
                      f" at {cfg.teacher.api_base}" if cfg.teacher.api_base else "")
-            act = TeacherDriver(teacher)
+            if cfg.driver == "dilu":
+                act = DiLuDriver(teacher, nested_config(cfg.dilu, DiLuConfig), Path(run_dir))
+            else:
+                act = TeacherDriver(teacher)
         name = f"driver_{cfg.driver}"
     recorder = None
     if cfg.record.enabled:
@@ -169,6 +185,8 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         result["fallback_rate"] = float(stats.get("teacher/fallback_rate", 0.0))
         warn_fallbacks(result["fallback_rate"], str(cfg.teacher.model))
         result["teacher"] = stats
+    if isinstance(act, DiLuDriver):
+        result["dilu"] = act.stats()
     write_json(os.path.join(run_dir, "eval.json"), result)
     write_json(os.path.join(run_dir, "eval_episodes.json"), episodes)
     return result

@@ -61,6 +61,7 @@ def _play(env, act: Act, seeds: list[int], recorder, phase: str, offset: int,
           meta: dict | None) -> list[dict]:
     """One batch of episodes, one per env, from ``seeds``."""
     reasoning = getattr(act, "reasoning", None)
+    end_episode = getattr(act, "end_episode", None)
     shape = tuple(env.batch_size)  # () for one highway env, (B,) for a batched env
     B = len(seeds)
     td = env.reset(TensorDict({EPISODE_SEED: torch.tensor(seeds).reshape(*shape, 1)
@@ -83,6 +84,8 @@ def _play(env, act: Act, seeds: list[int], recorder, phase: str, offset: int,
         for b in done.nonzero().reshape(-1).tolist():
             if out[b] is None:  # later steps of a finished env of the batch are ignored
                 out[b] = {**env.episode_end(b), "seed": seeds[b]}
+                if end_episode is not None:  # a driver that learns from its episodes (DiLu)
+                    end_episode(b, out[b], env)
         if not shape and out[0] is not None:
             break
         td = step_mdp(td)

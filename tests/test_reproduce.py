@@ -13,9 +13,10 @@ def test_the_plan_of_all_tables():
     steps = plan(o)
     train = [s for s in steps if s[0].startswith("train")]
     drivers = [s for s in steps if s[0].startswith("driver")]
-    assert len(train) == 6 and len(drivers) == 12  # 2 x 3 cells; expert and DiLu in each
+    assert len(train) == 1 and len(drivers) == 12  # one sweep; expert and DiLu in 2 x 3 cells
     cmd = train[0][1]
     assert "hydra/launcher=population" in cmd and "algo=maa2c,mappo,maacktr,ldpd" in cmd
+    assert "scenario=1,2" in cmd and "density=easy,medium,hard" in cmd
     assert "seed=0,2000,2021" in cmd and "train.episodes=5000" in cmd
     llm = plan(parse(["tables=1", "llm_models=openai/gpt-4o", "scenarios=1", "densities=easy"]))
     assert any("teacher.model=openai/gpt-4o" in s[1] for s in llm)
@@ -28,7 +29,8 @@ def test_the_plan_of_all_tables():
 def test_smoke_reproduction_runs_skips_and_reports(tmp_path):
     out = tmp_path / "repro"
     cmd = [sys.executable, "-m", "ldpd.reproduce", "budget=smoke", "tables=2,3", "scenarios=1",
-           "densities=easy", "seeds=0", "methods=ldpd", "num_envs=2", f"out={out}"]
+           "densities=easy,hard", "seeds=0", "methods=ldpd", "num_envs=2", "parallel=2",
+           f"out={out}"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     report = (out / "REPORT.md").read_text()
@@ -36,4 +38,5 @@ def test_smoke_reproduction_runs_skips_and_reports(tmp_path):
     assert "| 1 | Teacher (driver=expert) | " in report and "missing / 82%" in report
     assert (out / "fig4_reward.png").exists() and (out / "commands.txt").exists()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
-    assert r.returncode == 0 and r.stdout.count("done before") == 2
+    assert r.returncode == 0 and r.stdout.count("done before") == 3  # training, 2 drivers
+    assert "| hard | Ours (ldpd) | " in report  # the second population, in its own process

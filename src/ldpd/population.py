@@ -64,10 +64,28 @@ def check_population(cfgs) -> None:
             "runs one per process")
 
 
-def run_jobs(jobs: list[dict], max_runs: int | None = None) -> list[dict]:
+def _train_group(overrides, resumes, dirs) -> list[dict]:
+    """One population in a worker process (``processes`` > 1): the configs are composed again
+    from the jobs' overrides (a structured config does not pickle)."""
+    from ldpd.config import compose_config
+    from ldpd.run import prepare
+
+    logging.basicConfig(level=logging.INFO, format="[%(asctime)s][%(name)s][%(levelname)s] - "
+                        "%(message)s")
+    cfgs = []
+    for o, resume in zip(overrides, resumes):
+        cfg = compose_config([x for x in o if not x.lstrip("+~").startswith("hydra")])
+        prepare(cfg)
+        cfg.resume = resume
+        cfgs.append(cfg)
+    return train_population(cfgs, dirs)
+
+
+def run_jobs(jobs: list[dict], max_runs: int | None = None, processes: int = 1) -> list[dict]:
     """A sweep's jobs (``{"cfg", "dir"}`` each: a composed config and its run directory) as
     populations: grouped by ``shared_key``, at most ``max_runs`` runs each, trained one group
-    after the other. A run with an ``eval.json`` is done (its result is read back); one with
+    after the other, or ``processes`` groups at a time, each in its own process (one core
+    each). A run with an ``eval.json`` is done (its result is read back); one with
     ``checkpoints/last.pt`` resumes from it. Returns the results in the jobs' order."""
     from ldpd.run import prepare  # resolve_implied + check, as a single run gets them
 
@@ -83,13 +101,26 @@ def run_jobs(jobs: list[dict], max_runs: int | None = None) -> list[dict]:
         if cfg.resume is None and (out / "checkpoints" / "last.pt").exists():
             cfg.resume = str(out)  # cut short before: go on from its last checkpoint
         groups.setdefault(shared_key(cfg), []).append(i)
+    parts = []
     for members in groups.values():
         size = len(members) if not max_runs else int(max_runs)
-        for start in range(0, len(members), size):
-            part = members[start:start + size]
-            out = train_population([jobs[i]["cfg"] for i in part], [jobs[i]["dir"] for i in part])
-            for i, r in zip(part, out):
-                results[i] = r
+        parts += [members[start:start + size] for start in range(0, len(members), size)]
+    args = [([jobs[i]["cfg"] for i in part], [jobs[i]["dir"] for i in part]) for part in parts]
+    if int(processes) <= 1 or len(parts) <= 1:
+        outs = [train_population(*a) for a in args]
+    else:
+        import multiprocessing
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(int(processes),
+                                 mp_context=multiprocessing.get_context("spawn")) as pool:
+            futures = [pool.submit(_train_group, [jobs[i]["overrides"] for i in part],
+                                   [jobs[i]["cfg"].resume for i in part],
+                                   [jobs[i]["dir"] for i in part]) for part in parts]
+            outs = [f.result() for f in futures]
+    for part, out in zip(parts, outs):
+        for i, r in zip(part, out):
+            results[i] = r
     return results
 
 

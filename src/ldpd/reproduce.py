@@ -2,15 +2,15 @@
 
     python -m ldpd.reproduce [tables=1,2,3,4,5] [budget=paper|quarter|smoke] [out=DIR]
                              [scenarios=1,2] [densities=easy,medium,hard] [seeds=0,2000,2021]
-                             [methods=maa2c,mappo,maacktr,ldpd] [num_envs=8]
+                             [methods=maa2c,mappo,maacktr,ldpd] [num_envs=8] [parallel=1]
                              [llm_models=openai/gpt-4o-mini,...] [dry_run=false]
 
 What each table needs (``plan``):
 
 * Tables II, III and Fig. 4: the training runs, methods x scenarios x densities x seeds, as one
-  Hydra multirun per (scenario, density) on the population launcher
-  (``python -m ldpd.run -m ... hydra/launcher=population hydra.sweep.dir=OUT/train/s1_easy``):
-  the 12 runs of a cell train side by side in one process;
+  Hydra multirun on the population launcher (``python -m ldpd.run -m ... hydra/launcher=population
+  hydra.sweep.dir=OUT/train``): the 12 runs of a (scenario, density) cell train side by side in
+  one process, ``parallel`` cells at a time (one core each);
 * Table I: ``ldpd.evaluate`` with ``driver=expert`` and ``driver=dilu`` per cell, with
   ``driver=llm teacher.model=M`` for each of ``llm_models`` (a user with an API key fills the
   GPT-3.5 / GPT-4o rows), and the LDPD students of the training runs;
@@ -44,7 +44,8 @@ EVAL_SEEDS = {"smoke": ["eval.seeds=[0,20]"]}  # drivers and cross-density tests
 TABLES = (1, 2, 3, 4, 5)
 DEFAULTS = {"tables": "1,2,3,4,5", "budget": "paper", "out": "results/reproduce",
             "scenarios": "1,2", "densities": ",".join(DENSITIES), "seeds": "0,2000,2021",
-            "methods": ",".join(METHODS), "num_envs": "8", "llm_models": "", "dry_run": "false"}
+            "methods": ",".join(METHODS), "num_envs": "8", "llm_models": "", "parallel": "1",
+            "dry_run": "false"}
 CROSS = (("hard", "easy"), ("hard", "medium"), ("medium", "easy"))
 
 
@@ -70,6 +71,7 @@ def parse(argv: list[str]) -> dict:
         scenarios = [int(s) for s in lists["scenarios"]]
         seeds = [int(s) for s in lists["seeds"]]
         num_envs = int(opts["num_envs"])
+        parallel = int(opts["parallel"])
     except ValueError as e:
         raise ReproduceError(f"a number was expected: {e}") from None
     for name, got, allowed in (("tables", tables, TABLES), ("scenarios", scenarios, (1, 2)),
@@ -81,7 +83,8 @@ def parse(argv: list[str]) -> dict:
                                  f"{', '.join(map(str, allowed))}")
     return {"tables": tables, "budget": opts["budget"], "out": Path(opts["out"]),
             "scenarios": scenarios, "densities": lists["densities"], "seeds": seeds,
-            "methods": lists["methods"], "num_envs": num_envs, "llm_models": lists["llm_models"],
+            "methods": lists["methods"], "num_envs": num_envs, "parallel": parallel,
+            "llm_models": lists["llm_models"],
             "dry_run": opts["dry_run"].lower() in ("1", "true", "yes")}
 
 
@@ -103,14 +106,17 @@ def plan(o: dict) -> list[tuple[str, list[str], Path]]:
     if tables & {4, 5}:  # the trained densities the cross tests need
         cells += [(s, d) for s in o["scenarios"] for d in ("hard", "medium")
                   if (s, d) not in cells]
-    if train_needed:
-        for s, d in cells:
-            sweep = out / "train" / f"s{s}_{d}"
-            steps.append((f"train scenario {s} {d}", _py(
-                "ldpd.run", "-m", *budget, f"scenario={s}", f"density={d}",
-                f"algo={','.join(methods)}", f"seed={','.join(map(str, o['seeds']))}",
-                f"env.num_envs={o['num_envs']}", "train.progress=log",
-                "hydra/launcher=population", f"hydra.sweep.dir={sweep}"), sweep / ".done"))
+    if train_needed:  # one sweep: the launcher makes one population per cell
+        scen = sorted({s for s, _ in cells})
+        dens = [d for d in DENSITIES if d in {d for _, d in cells}]
+        sweep = out / "train"
+        steps.append((f"train {len(scen) * len(dens)} cells", _py(
+            "ldpd.run", "-m", *budget, f"scenario={','.join(map(str, scen))}",
+            f"density={','.join(dens)}", f"algo={','.join(methods)}",
+            f"seed={','.join(map(str, o['seeds']))}", f"env.num_envs={o['num_envs']}",
+            "train.progress=log", "hydra/launcher=population",
+            f"hydra.launcher.processes={o['parallel']}", f"hydra.sweep.dir={sweep}"),
+            sweep / ".done"))
     if tables & {1, 3}:
         for s, d in [(s, d) for s in o["scenarios"] for d in o["densities"]]:
             drivers = [("expert", []), ("dilu", [])] if 1 in tables else [("expert", [])]
@@ -131,10 +137,10 @@ def cross_steps(o: dict) -> list[tuple[str, list[str], Path]]:
         return []
     steps = []
     ev_seeds = EVAL_SEEDS.get(o["budget"], [])
+    sweep = o["out"] / "train"
     for s in o["scenarios"]:
         for trained, applied in CROSS:
-            sweep = o["out"] / "train" / f"s{s}_{trained}"
-            for run in sorted(sweep.glob("*_ldpd_*")) if sweep.exists() else []:
+            for run in sorted(sweep.glob(f"*_ldpd_s{s}_{trained}_seed*")):
                 if not (run / "checkpoints" / "last.pt").exists():
                     continue
                 dst = o["out"] / "cross" / f"s{s}_{trained}_to_{applied}" / run.name

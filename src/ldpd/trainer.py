@@ -38,7 +38,8 @@ from ldpd.students.distill import kl_weight
 from ldpd.students.networks import make_actor, make_critic
 from ldpd.teacher.teacher import make_safety_checker
 from ldpd.teacher.transform import make_teacher
-from ldpd.vocab import ACTION_MASK, DONE, EPISODE, OBSERVATION, STATE
+from ldpd.vocab import (ACTION_MASK, ALIVE, DONE, EPISODE, OBSERVATION, STATE, TEACHER_ACTION,
+                        TEACHER_VALID)
 
 log = logging.getLogger("ldpd")
 
@@ -519,11 +520,14 @@ class PopulationPolicy(TensorDictModuleBase):
 
     def forward(self, td):
         n = self.size
+        # only what a policy reads is sliced (the step's tensordict holds much more)
+        sub = td.select(*self.in_keys, ALIVE, TEACHER_ACTION, TEACHER_VALID, strict=False)
         parts = []
         for k, (t, policy) in enumerate(zip(self.trainers, self.policies)):
             with t.streams():
-                parts.append(policy(td[k * n:(k + 1) * n]))
-        return torch.cat(parts, 0)
+                parts.append(policy(sub[k * n:(k + 1) * n]))
+        td.update(torch.cat(parts, 0))
+        return td
 
 
 def train_together(trainers: list[Trainer]) -> list[dict]:

@@ -6,7 +6,8 @@ group of runs that can share an env (``ldpd.population``).
 Each job gets its usual run directory (``hydra.sweep.dir``/``hydra.sweep.subdir``, with
 ``.hydra/config.yaml``, ``hydra.yaml`` and ``overrides.yaml``); the jobs are grouped by
 ``ldpd.population.shared_key`` (scenario, density, env, ...), and the groups are trained one
-after the other, each as one population (``hydra.launcher.max_runs`` splits a large group).
+after the other, each as one population (``hydra.launcher.max_runs`` splits a large group;
+``hydra.launcher.processes=2`` trains two populations at once, one per core).
 Rerun the same command with the same ``hydra.sweep.dir`` after an interruption: a run with an
 ``eval.json`` is skipped, a run with ``checkpoints/last.pt`` resumes from it.
 """
@@ -34,6 +35,7 @@ log = logging.getLogger("ldpd")
 class PopulationLauncherConf:
     _target_: str = "hydra_plugins.ldpd_population.population_launcher.PopulationLauncher"
     max_runs: Optional[int] = None  # at most this many runs per population (None: no limit)
+    processes: int = 1  # populations trained at once, each in its own process (one core each)
 
 
 ConfigStore.instance().store(group="hydra/launcher", name="population",
@@ -41,9 +43,10 @@ ConfigStore.instance().store(group="hydra/launcher", name="population",
 
 
 class PopulationLauncher(Launcher):
-    def __init__(self, max_runs: Optional[int] = None) -> None:
+    def __init__(self, max_runs: Optional[int] = None, processes: int = 1) -> None:
         super().__init__()
         self.max_runs = max_runs
+        self.processes = int(processes)
         self.config: Optional[DictConfig] = None
         self.hydra_context: Optional[HydraContext] = None
 
@@ -88,7 +91,7 @@ class PopulationLauncher(Launcher):
             log.info("#%d : %s", initial_job_idx + i, " ".join(filter_overrides(overrides)))
         configure_log(jobs[0]["hydra_cfg"].hydra.job_logging, self.config.hydra.verbose)
         try:
-            results = run_jobs(jobs, max_runs=self.max_runs)
+            results = run_jobs(jobs, max_runs=self.max_runs, processes=self.processes)
         except (ConfigError, ExperimentConfigError, FileNotFoundError, ValueError) as e:
             print(f"ldpd: error: {e}", file=sys.stderr)
             sys.exit(2)

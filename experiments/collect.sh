@@ -1,0 +1,17 @@
+#!/usr/bin/env bash
+# Copies a finished run's summary into results/: eval.json, metrics.csv, its composed config and
+# overrides, and command.txt (the exact command, the code's commit, the wall time).
+# Usage: experiments/collect.sh RUN_DIR DEST_DIR "COMMAND" "NOTE"
+set -eu
+src=$1; dst=$2; cmd=$3; note=${4:-}
+[ -f "$src/eval.json" ] || { echo "collect: $src has no eval.json (not finished)" >&2; exit 1; }
+mkdir -p "$dst"
+cp "$src/eval.json" "$src/metrics.csv" "$dst/"
+cp "$src/.hydra/config.yaml" "$dst/config.yaml"
+cp "$src/.hydra/overrides.yaml" "$dst/overrides.yaml"
+wall=$(python3 -c "import csv,sys; r=list(csv.DictReader(open('$src/metrics.csv'))); print(round(float(r[-1]['wall_s'])))")
+{ echo "# code: commit $(git rev-parse --short HEAD) tree ($(date -u +%F)); one core of the shared 2-core CPU"
+  [ -n "$note" ] && echo "# $note"
+  echo "$cmd"
+  echo "# wall time: $wall s of training (evaluations included) + the final 30-seed evaluation"; } > "$dst/command.txt"
+echo "collected $src -> $dst"

@@ -1,0 +1,9 @@
+- experiment=paper
+- scenario=1
+- density=easy
+- env.backend=batched
+- env.num_envs=8
+- algo=ldpd
+- teaching.execute=student
+- seed=2021
+- train.progress=log

@@ -378,12 +378,15 @@ def test_truncated_answer_is_its_own_category(fake_llm):
 
     sc = env_scene(cavs=2)
     fake_llm.responder = lambda body: (
-        {"text": "Thought: the merge gap is", "finish_reason": "length"} if ego(body)["slot"] == 0
+        {"text": "Thought: the merge gap is too small to SLOWER", "finish_reason": "length"}
+        if ego(body)["slot"] == 0
         else {"text": "Thought: fine.\nFinal Answer: IDLE", "finish_reason": "length"})
     p = Planner(client(fake_llm), max_turns=1, use_tools=False)
     res = p.plan(sc)
     assert res[0].error == "truncated" and res[1].action == IDLE
     assert p.stats["parse/truncated"] == 1 and p.stats["parse/unparseable"] == 0
+    # the cut answer mentions an action: still truncated, not a rejected mention
+    assert p.stats["parse/mention_rejected"] == 0
 
 
 def test_tools_ignored_warning_and_json_tool_calls(fake_llm, caplog):

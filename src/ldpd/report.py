@@ -398,7 +398,11 @@ def report(paths, out: Path) -> Path:
              "number. `missing`: no run for that cell.", ""]
     for name, title, fn in (("table1", "Table I: success rate", table1),
                             ("table2", "Table II: evaluation reward, collision rate, average "
-                                       "speed (m/s), average PET (s)", table2),
+                                       "speed (m/s), average PET (s). PET here is the "
+                                       "post-encroachment time in seconds at the merge conflict "
+                                       "zone; the paper's values come from its lineage's proxy "
+                                       "(decision steps between two vehicles within 5 m), so "
+                                       "that column is not comparable", table2),
                             ("table3", "Table III: teacher and students, success rate", table3),
                             ("table4", "Tables IV-V: cross-density tests (LDPD)", table4),
                             ("early", "Early exploration and final performance", early_and_final)):

@@ -365,7 +365,8 @@ class Planner:
             return True
         res.reason = self._trim(text)
         if parsed.action is None:
-            if parsed.mention_rejected:
+            # of the unparseable answers only: a truncated one is its own category
+            if parsed.mention_rejected and not resp.truncated:
                 self.stats["parse/mention_rejected"] += 1
                 if "mention_rejected" not in self._logged:
                     self._logged.add("mention_rejected")

@@ -57,6 +57,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in text  # a variant row
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
     assert "| 1 | Students (ldpd) | 100% ± 0 (n=3) / 100% |" in text
+    assert "| 1 | Ours: LDPD students (ldpd[teaching.execute=student]) | 100% (n=1) / 100% |" in text
     rows = list(csv.DictReader((out / "table2.csv").open()))
     cell = [r for r in rows if r["method"] == "maa2c" and r["scenario"] == "1"
             and r["density"] == "easy" and r["metric"] == "reward"][0]

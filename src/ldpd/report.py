@@ -222,6 +222,13 @@ def _success_rows(label: str, sel_by_density, paper: tuple | None, s: int, table
     return cells, rows
 
 
+def _ldpd_methods(runs) -> list[str]:
+    """LDPD and each of its variants that has training runs (``ldpd`` alone when none has)."""
+    found = sorted({r["method"] for r in runs if r["kind"] == "train"
+                    and r["method"].split("[")[0] == "ldpd"})
+    return found or ["ldpd"]
+
+
 def table1(runs) -> tuple[list[str], list[dict]]:
     """Success rates: LLM drivers by model name, the expert, DiLu, the LDPD students."""
     lines = ["| Scenario | Model | Easy | Medium | Hard |", "|---|---|---|---|---|"]
@@ -239,12 +246,17 @@ def table1(runs) -> tuple[list[str], list[dict]]:
                     ("offline expert (driver=expert)",
                      lambda d: _select(evals, method="driver_expert", scenario=s, density=d),
                      None),
-                    ("DiLu-style (driver=dilu)",
-                     lambda d: _select(evals, method="driver_dilu", scenario=s, density=d),
-                     PAPER_T1[s]["DiLu"]),
-                    ("Ours: LDPD students",
-                     lambda d: _select(runs, method="ldpd", kind="train", scenario=s, density=d),
-                     PAPER_T1[s]["Ours"])]
+                    ]
+        dilu_models = sorted({str(r["eval"].get("model")) for r in evals
+                              if r["method"] == "driver_dilu"}) or ["(any model)"]
+        entries += [(f"DiLu-style (driver=dilu, {m})",
+                     lambda d, m=m: [r for r in _select(evals, method="driver_dilu", scenario=s,
+                                                        density=d)
+                                     if str(r["eval"].get("model")) == m],
+                     PAPER_T1[s]["DiLu"]) for m in dilu_models]
+        entries += [(f"Ours: LDPD students ({m})",
+                     lambda d, m=m: _select(runs, method=m, kind="train", scenario=s, density=d),
+                     PAPER_T1[s]["Ours"]) for m in _ldpd_methods(runs)]
         for label, sel, paper in entries:
             cells, rs = _success_rows(label, sel, paper, s, 1)
             rows += rs
@@ -261,9 +273,9 @@ def table3(runs) -> tuple[list[str], list[dict]]:
                 ("Teacher (driver=expert)",
                  lambda d: _select(evals, method="driver_expert", scenario=s, density=d),
                  PAPER_T3[s]["Teacher"]),
-                ("Students (ldpd)",
-                 lambda d: _select(runs, method="ldpd", kind="train", scenario=s, density=d),
-                 PAPER_T3[s]["Students"])):
+                *[(f"Students ({m})",
+                   lambda d, m=m: _select(runs, method=m, kind="train", scenario=s, density=d),
+                   PAPER_T3[s]["Students"]) for m in _ldpd_methods(runs)]):
             cells, rs = _success_rows(label, sel, paper, s, 3)
             rows += rs
             lines.append(f"| {s} | {label} | " + " | ".join(cells) + " |")

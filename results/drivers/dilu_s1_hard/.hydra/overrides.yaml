@@ -1,0 +1,4 @@
+- driver=dilu
+- scenario=1
+- density=hard
+- record.enabled=false

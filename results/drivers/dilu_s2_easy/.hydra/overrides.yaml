@@ -1,0 +1,4 @@
+- driver=dilu
+- scenario=2
+- density=easy
+- record.enabled=false

@@ -1,0 +1,4 @@
+- driver=dilu
+- scenario=2
+- density=medium
+- record.enabled=false

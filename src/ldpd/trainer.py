@@ -24,8 +24,10 @@ from pathlib import Path
 import numpy as np
 import torch
 from omegaconf import OmegaConf
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import InteractionType, TensorDictModuleBase
+from tensordict.nn.probabilistic import interaction_type
 from torchrl.collectors import Collector
+from torchrl.modules import MaskedCategorical, ProbabilisticActor
 
 from ldpd.config import ExperimentConfigError, env_overrides
 from ldpd.environment import (base_env, make_env, make_policy, record_transform,
@@ -38,8 +40,8 @@ from ldpd.students.distill import kl_weight
 from ldpd.students.networks import make_actor, make_critic
 from ldpd.teacher.teacher import make_safety_checker
 from ldpd.teacher.transform import make_teacher
-from ldpd.vocab import (ACTION_MASK, ALIVE, DONE, EPISODE, OBSERVATION, STATE, TEACHER_ACTION,
-                        TEACHER_VALID)
+from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ACTION_MASK, ALIVE, DONE, EPISODE, LOGITS,
+                        OBSERVATION, STATE, TEACHER_ACTION, TEACHER_VALID)
 
 log = logging.getLogger("ldpd")
 
@@ -522,11 +524,26 @@ class PopulationPolicy(TensorDictModuleBase):
         n = self.size
         # only what a policy reads is sliced (the step's tensordict holds much more)
         sub = td.select(*self.in_keys, ALIVE, TEACHER_ACTION, TEACHER_VALID, strict=False)
-        parts = []
+        sampling = interaction_type() == InteractionType.RANDOM
+        obs, mask = td.get(OBSERVATION), td.get(ACTION_MASK)
+        parts: dict = {key: [] for key in self.out_keys}
         for k, (t, policy) in enumerate(zip(self.trainers, self.policies)):
+            sl = slice(k * n, (k + 1) * n)
             with t.streams():
-                parts.append(policy(sub[k * n:(k + 1) * n]))
-        td.update(torch.cat(parts, 0))
+                if sampling and isinstance(policy, ProbabilisticActor):
+                    # the actor's own computation without its tensordict plumbing (~1 ms a
+                    # call): the same logits, the same draw from the same stream, bit for bit
+                    logits = policy.module[0].module(obs[sl])
+                    dist = MaskedCategorical(logits=logits, mask=mask[sl])
+                    action = dist.sample()
+                    out = {LOGITS: logits, ACTION: action, ACTION_LOG_PROB: dist.log_prob(action)}
+                else:
+                    res = policy(sub[sl])
+                    out = {key: res.get(key) for key in self.out_keys}
+            for key in self.out_keys:
+                parts[key].append(out[key])
+        for key, values in parts.items():
+            td.set(key, torch.cat(values, 0))
         return td
 
 

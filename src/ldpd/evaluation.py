@@ -53,29 +53,56 @@ def run_episodes(env, act: Act, seeds, recorder=None, phase: str = "eval",
         if len(chunk) != B:
             raise ValueError(f"{len(seeds)} seeds do not fill batches of the env's {B} envs: "
                              "build the evaluation env with as many envs as seeds")
-        out += _play(env, act, chunk, recorder, phase, episode_offset + start, meta)
+        out += _play(env, act, chunk, [recorder] * B, phase,
+                     [episode_offset + start + b for b in range(B)], [meta] * B)
     return out
 
 
-def _play(env, act: Act, seeds: list[int], recorder, phase: str, offset: int,
-          meta: dict | None) -> list[dict]:
-    """One batch of episodes, one per env, from ``seeds``."""
+def run_episode_groups(env, act: Act, groups: list[dict], phase: str = "eval") -> list[list[dict]]:
+    """Several runs' evaluation episodes as one batch (a population's runs whose evaluation
+    point falls on the same batch): group g is ``{"seeds", "recorder", "offset", "meta"}``,
+    its episodes recorded in its recorder from episode ``offset`` on, exactly as
+    ``run_episodes`` would record them alone; ``act`` acts for the whole batch (group g's
+    slice by group g's policy). ``env`` has one env per seed of all groups."""
+    seeds, recs, offsets, metas, sizes = [], [], [], [], []
+    for g in groups:
+        n = len(g["seeds"])
+        seeds += [int(x) for x in g["seeds"]]
+        recs += [g.get("recorder")] * n
+        offsets += [int(g.get("offset", 0)) + i for i in range(n)]
+        metas += [g.get("meta")] * n
+        sizes.append(n)
+    if int(env.num_envs) != len(seeds):
+        raise ValueError(f"the env has {env.num_envs} envs for {len(seeds)} seeds")
+    out = _play(env, act, seeds, recs, phase, offsets, metas)
+    split, start = [], 0
+    for n in sizes:
+        split.append(out[start:start + n])
+        start += n
+    return split
+
+
+def _play(env, act: Act, seeds: list[int], recorders: list, phase: str, offsets: list[int],
+          metas: list) -> list[dict]:
+    """One batch of episodes, one per env, from ``seeds``; env b's recorder, episode number
+    and meta are ``recorders[b]``, ``offsets[b]`` and ``metas[b]``."""
     reasoning = getattr(act, "reasoning", None)
     end_episode = getattr(act, "end_episode", None)
     shape = tuple(env.batch_size)  # () for one highway env, (B,) for a batched env
     B = len(seeds)
     td = env.reset(TensorDict({EPISODE_SEED: torch.tensor(seeds).reshape(*shape, 1)
                                if shape else torch.tensor(seeds)}, shape))
-    counts = env.counts(list(range(B))) if recorder is not None else None
+    recording = any(r is not None for r in recorders)
+    counts = env.counts(list(range(B))) if recording else None
     frames: list[list[dict]] = [[] for _ in range(B)]
     out: list[dict | None] = [None] * B
     while any(o is None for o in out):
         td = act(td, env)
         td = env.step(td)
         done = td.get(("next", DONE)).reshape(-1)
-        if recorder is not None:
-            scenes = env.scenes([b for b in range(B) if out[b] is None])
-            live = [b for b in range(B) if out[b] is None]
+        if recording:
+            live = [b for b in range(B) if out[b] is None and recorders[b] is not None]
+            scenes = env.scenes(live)
             reward = td.get(("next", *REWARD))
             for b, scene in zip(live, scenes):
                 tb, rb = (td[b], reward[b]) if shape else (td, reward)
@@ -89,15 +116,17 @@ def _play(env, act: Act, seeds: list[int], recorder, phase: str, offset: int,
         if not shape and out[0] is not None:
             break
         td = step_mdp(td)
-    if recorder is not None:
-        for b in range(B):
-            info = {"seed": seeds[b], "phase": phase, "scenario": env.scenario,
-                    "density": env.density, "n_cav": int(counts[0][b]),
-                    "n_hv": int(counts[1][b]), **(meta or {})}
-            if recorder.start_episode(offset + b, info):
-                for frame in frames[b]:
-                    recorder.log_step(frame)
-                recorder.end_episode(out[b])
+    for b in range(B) if recording else ():
+        rec = recorders[b]
+        if rec is None:
+            continue
+        info = {"seed": seeds[b], "phase": phase, "scenario": env.scenario,
+                "density": env.density, "n_cav": int(counts[0][b]),
+                "n_hv": int(counts[1][b]), **(metas[b] or {})}
+        if rec.start_episode(offsets[b], info):
+            for frame in frames[b]:
+                rec.log_step(frame)
+            rec.end_episode(out[b])
     return out
 
 

@@ -32,7 +32,7 @@ from torchrl.modules import MaskedCategorical, ProbabilisticActor
 from ldpd.config import ExperimentConfigError, env_overrides
 from ldpd.environment import (base_env, make_env, make_policy, record_transform,
                               teacher_transform)
-from ldpd.evaluation import run_episodes, student_act, summarise
+from ldpd.evaluation import run_episode_groups, run_episodes, student_act, summarise
 from ldpd.loggers import CSVLogger, Loggers, WandbLogger
 from ldpd.record import RunRecorder
 from ldpd.students.algorithms import make_algorithm
@@ -340,8 +340,15 @@ class Trainer:
         self.next_eval = (self.episode // self.cfg.train.eval_every + 1) * self.cfg.train.eval_every
         self.last_logs: dict = {}
         self.sps_t, self.sps_frames = time.perf_counter(), self.frames
+        self.pending_eval: tuple | None = None  # a population evaluates its due runs together
         if self.episode == 0:
-            self._eval_point(self.last_logs, 0.0, progress)
+            self._due(self.last_logs, 0.0)
+
+    def _due(self, logs: dict, sps: float) -> None:
+        if self.group is not None:
+            self.pending_eval = (logs, sps)
+        else:
+            self._eval_point(logs, sps, self.progress)
 
     def learn(self, batch) -> None:
         """This run's part of one collected batch: count its episodes, update the students
@@ -380,7 +387,7 @@ class Trainer:
         sps = (self.frames - self.sps_frames) / max(now - self.sps_t, 1e-9)
         progress.update(min(self.episode, total), {"SPS": f"{sps:.0f}"})
         if self.episode >= self.next_eval or self.episode >= total:
-            self._eval_point(logs, sps, progress)
+            self._due(logs, sps)
             self.next_eval = (self.episode // cfg.train.eval_every + 1) * cfg.train.eval_every
             self.sps_t, self.sps_frames = time.perf_counter(), self.frames
 
@@ -396,11 +403,17 @@ class Trainer:
         self.close()
         return result
 
-    def _eval_point(self, logs: dict, sps: float, progress: Progress) -> None:
-        cfg = self.cfg
-        k = int(cfg.train.eval_episodes)
-        base = int(cfg.eval.interval_seed_offset)
-        summary, _ = self.evaluate([base + i for i in range(k)], phase="eval")
+    def eval_seeds(self) -> list[int]:
+        """The episodes of an evaluation point during training (not the final 30 seeds)."""
+        base = int(self.cfg.eval.interval_seed_offset)
+        return [base + i for i in range(int(self.cfg.train.eval_episodes))]
+
+    def _eval_point(self, logs: dict, sps: float, progress: Progress,
+                    summary: dict | None = None) -> None:
+        """An evaluation point: evaluate (unless a population did, ``summary``), log the
+        metrics.csv row, checkpoint."""
+        if summary is None:
+            summary, _ = self.evaluate(self.eval_seeds(), phase="eval")
         row = {
             "episode": self.episode, "frames": self.frames,
             "eval_reward": summary["reward"], "eval_reward_std": summary["reward_std"],
@@ -547,6 +560,48 @@ class PopulationPolicy(TensorDictModuleBase):
         return td
 
 
+def evaluate_due(trainers: list[Trainer]) -> None:
+    """A population's runs whose evaluation point is due in this batch, evaluated as one batch
+    of their episodes (``run_episode_groups``): each run's slice by its own policy, in its
+    own streams, recorded in its own files; then each run logs and checkpoints as alone."""
+    due = [t for t in trainers if getattr(t, "pending_eval", None) is not None]
+    if not due:
+        return
+    lead = trainers[0]  # owns the evaluation envs (one per size; the runs share the config)
+    if lead.eval_backend != "batched":  # highway-env evaluates one episode at a time anyway
+        for t in due:
+            logs, sps = t.pending_eval
+            t.pending_eval = None
+            with t.streams():
+                t._eval_point(logs, sps, t.progress)
+        return
+    acts = [(t, student_act(t.algo.actor, bool(t.cfg.eval.deterministic), t.device))
+            for t in due]
+    groups = [{"seeds": t.eval_seeds(), "recorder": t.recorder, "offset": t.recorded,
+               "meta": {"train_episode": t.episode}} for t in due]
+    sizes = [len(g["seeds"]) for g in groups]
+    keys = list(due[0].algo.actor.out_keys)
+
+    def act(td, env):
+        parts, start = [], 0
+        for (t, a), n in zip(acts, sizes):
+            with t.streams():
+                parts.append(a(td[start:start + n], env))
+            start += n
+        for key in keys:
+            td.set(key, torch.cat([p.get(key) for p in parts], 0))
+        return td
+
+    results = run_episode_groups(lead._eval_env(sum(sizes)), act, groups, phase="eval")
+    for t, eps in zip(due, results):
+        t.recorded += len(eps)
+        logs, sps = t.pending_eval
+        t.pending_eval = None
+        with t.streams():
+            t._eval_point(logs, sps, t.progress, summary=summarise(eps))
+        t.sps_t, t.sps_frames = time.perf_counter(), t.frames
+
+
 def train_together(trainers: list[Trainer]) -> list[dict]:
     """The one training loop (module docstring), for one run or for a population of runs
     sharing one env (``ldpd.population``): each batch is split by run, and every run learns
@@ -570,6 +625,7 @@ def train_together(trainers: list[Trainer]) -> list[dict]:
             with t.streams():
                 t.begin(Progress(int(t.cfg.train.episodes), mode, initial=t.episode,
                                  prefix="" if K == 1 else f"[{t.run_dir.name}] "))
+        evaluate_due(trainers)
         for batch in collector:
             for k, t in enumerate(trainers):
                 if not t.finished:
@@ -578,6 +634,7 @@ def train_together(trainers: list[Trainer]) -> list[dict]:
                     rec = record_transform(lead.env) if K > 1 and t.finished else None
                     if rec is not None:  # its envs go on stepping for the others
                         rec.close_group(k)
+            evaluate_due(trainers)
             collector.update_policy_weights_()
             if all(t.finished for t in trainers) or (deadline and time.perf_counter() > deadline):
                 break

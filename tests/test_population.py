@@ -72,24 +72,25 @@ def test_runs_that_cannot_share_an_env_are_refused():
 
 
 def test_the_population_launcher_runs_skips_and_resumes(tmp_path):
-    """hydra/launcher=population: each job's own run directory; run again, the finished runs
-    are skipped and a run cut short resumes from its checkpoint."""
+    """hydra/launcher=population: each job's own run directory; two densities cannot share an
+    env, so two populations, here trained at once in two processes; run again, the finished
+    runs are skipped and a run cut short resumes from its checkpoint."""
     sweep = tmp_path / "sweep"
-    cmd = [sys.executable, "-m", "ldpd.run", "-m", "experiment=smoke", "seed=0,1",
-           "env.num_envs=2", "hydra/launcher=population", f"hydra.sweep.dir={sweep}",
-           "train.progress=log"]
+    cmd = [sys.executable, "-m", "ldpd.run", "-m", "experiment=smoke", "density=easy,hard",
+           "env.num_envs=2", "hydra/launcher=population", "hydra.launcher.processes=2",
+           f"hydra.sweep.dir={sweep}", "train.progress=log"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     dirs = sorted(p for p in sweep.iterdir() if p.is_dir())
-    assert [p.name for p in dirs] == ["0_maa2c_s1_easy_seed0", "1_maa2c_s1_easy_seed1"]
+    assert [p.name for p in dirs] == ["0_maa2c_s1_easy_seed0", "1_maa2c_s1_hard_seed0"]
     for d in dirs:
         assert (d / ".hydra" / "config.yaml").exists() and (d / "eval.json").exists()
-    assert "population of 2 runs" in r.stdout
+    assert json.loads((dirs[1] / "eval.json").read_text())["density"] == "hard"
     first = (dirs[1] / "eval.json").read_text()
     (dirs[1] / "eval.json").unlink()  # as if killed after its last checkpoint
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     assert "0_maa2c_s1_easy_seed0: finished before, skipped" in r.stdout
-    assert "resumed from" in r.stdout and "population of 1 run:" in r.stdout
+    assert "resumed from" in r.stdout and "population of 1 run: 1_maa2c_s1_hard_seed0" in r.stdout
     assert json.loads((dirs[1] / "eval.json").read_text()) == json.loads(first)
 

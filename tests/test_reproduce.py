@@ -29,8 +29,7 @@ def test_the_plan_of_all_tables():
 def test_smoke_reproduction_runs_skips_and_reports(tmp_path):
     out = tmp_path / "repro"
     cmd = [sys.executable, "-m", "ldpd.reproduce", "budget=smoke", "tables=2,3", "scenarios=1",
-           "densities=easy,hard", "seeds=0", "methods=ldpd", "num_envs=2", "parallel=2",
-           f"out={out}"]
+           "densities=easy", "seeds=0", "methods=ldpd", "num_envs=2", f"out={out}"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     report = (out / "REPORT.md").read_text()
@@ -38,5 +37,4 @@ def test_smoke_reproduction_runs_skips_and_reports(tmp_path):
     assert "| 1 | Teacher (driver=expert) | " in report and "missing / 82%" in report
     assert (out / "fig4_reward.png").exists() and (out / "commands.txt").exists()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
-    assert r.returncode == 0 and r.stdout.count("done before") == 3  # training, 2 drivers
-    assert "| hard | Ours (ldpd) | " in report  # the second population, in its own process
+    assert r.returncode == 0 and r.stdout.count("done before") == 2  # training, the driver

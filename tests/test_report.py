@@ -43,6 +43,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
         _run(tmp_path / "runs", f"ldpd_{s}", "ldpd", s, r + 50, 1.0)
     _run(tmp_path / "runs", "ldpd_student", "ldpd", 0, 99.0, 1.0,
          teaching={"execute": "student"})
+    _run(tmp_path / "runs", "zz_maa2c_0_again", "maa2c", 0, 1000.0, 0.0)  # a repeat of seed 0
     ev = tmp_path / "runs" / "expert_s1_easy"
     ev.mkdir()
     (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
@@ -53,6 +54,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     text = path.read_text()
     # Table II, MAA2C scenario 1 easy: mean 20, t(2) interval 24.84, 3 seeds, the paper's 67.52
     assert "| easy | maa2c | 20.00 ± 24.84 (n=3) / 67.52 | missing / 53.03 |" in text
+    assert "zz_maa2c_0_again (repeats" in text and "1 repeats of a run (not counted)" in text
     assert "| easy | Ours (ldpd) | 70.00 ± 24.84 (n=3) / 80.44 |" in text
     assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in text  # a variant row
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text

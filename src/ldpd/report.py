@@ -156,6 +156,18 @@ def load_runs(paths) -> list[dict]:
             else:
                 run["method"] = str(result.get("algo"))  # driver_expert, driver_llm, maa2c...
             runs.append(run)
+    # one training run per method, cell and seed: a repeat (e.g. the same run made again in a
+    # population) would count a seed twice; the first in path order is kept, the rest listed
+    seen_keys: dict = {}
+    for run in runs:
+        if run["kind"] != "train":
+            continue
+        key = (run["method"], run["scenario"], run["density"], run["seed"])
+        if key in seen_keys:
+            run["kind"] = "duplicate"
+            run["duplicate_of"] = seen_keys[key]
+        else:
+            seen_keys[key] = run["dir"]
     return runs
 
 
@@ -405,7 +417,8 @@ def report(paths, out: Path) -> Path:
     runs = load_runs(paths)
     parts = ["# Reproduction report", "",
              f"{len(runs)} run directories: {sum(r['kind'] == 'train' for r in runs)} training "
-             f"runs, {sum(r['kind'] == 'eval' for r in runs)} evaluations. Each cell: this "
+             f"runs, {sum(r['kind'] == 'eval' for r in runs)} evaluations, "
+             f"{sum(r['kind'] == 'duplicate' for r in runs)} repeats of a run (not counted). Each cell: this "
              "platform's mean ± the 95% interval over seeds (n = seeds), then / the paper's "
              "number. `missing`: no run for that cell.", ""]
     for name, title, fn in (("table1", "Table I: success rate", table1),
@@ -429,7 +442,8 @@ def report(paths, out: Path) -> Path:
               "|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["kind"], r["method"], r["scenario"], r["density"],
                                          str(r["seed"]))):
-        parts.append(f"| {r['dir']} | {r['method']} | {r['scenario']} | {r['density']} | "
+        note = f" (repeats {r['duplicate_of']}: not counted)" if r["kind"] == "duplicate" else ""
+        parts.append(f"| {r['dir']}{note} | {r['method']} | {r['scenario']} | {r['density']} | "
                      f"{r['seed']} |")
     path = out / "REPORT.md"
     path.write_text("\n".join(parts) + "\n")

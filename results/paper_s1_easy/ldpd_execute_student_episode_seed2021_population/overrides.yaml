@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- env.num_envs=8
+- seed=2021
+- teaching.execute=student
+- train.progress=log

@@ -68,10 +68,11 @@ class Memory:
                         continue
                     try:
                         item = json.loads(line)
-                        assert isinstance(item, dict) and {"description", "action"} <= item.keys()
-                    except (json.JSONDecodeError, AssertionError):
+                    except json.JSONDecodeError:
+                        item = None
+                    if not (isinstance(item, dict) and {"description", "action"} <= item.keys()):
                         raise ValueError(f"{src}:{n}: not a DiLu memory line (JSON with "
-                                         "description and action)") from None
+                                         "description and action)")
                     self.items.append(item)
             elif src == initial:
                 raise FileNotFoundError(f"dilu.memory={str(initial)!r}: no such file")
@@ -175,7 +176,8 @@ class DiLuDriver:
         decisions = self.teacher.decide_many(scenes)
         for b, (sc, d) in enumerate(zip(scenes, decisions)):
             if sc.step == 0:  # a new episode in env b
-                self._history[b], _ = [], self._closed.discard(b)
+                self._history[b] = []
+                self._closed.discard(b)
             if b not in self._closed:
                 recs = self.teacher.enhancer.enhance(sc)
                 self._history.setdefault(b, []).append((sc, recs, list(d.action)))

@@ -101,12 +101,11 @@ def plan(o: dict) -> list[tuple[str, list[str], Path]]:
     methods = list(o["methods"])
     if tables & {4, 5} and "ldpd" not in methods:
         methods.append("ldpd")  # the cross-density tests are of LDPD runs
-    train_needed = tables & {1, 2, 3, 4, 5}
     cells = [(s, d) for s in o["scenarios"] for d in o["densities"]]
     if tables & {4, 5}:  # the trained densities the cross tests need
         cells += [(s, d) for s in o["scenarios"] for d in ("hard", "medium")
                   if (s, d) not in cells]
-    if train_needed:  # one sweep: the launcher makes one population per cell
+    if tables:  # every table needs the training runs; one sweep, one population per cell
         scen = sorted({s for s, _ in cells})
         dens = [d for d in DENSITIES if d in {d for _, d in cells}]
         sweep = out / "train"

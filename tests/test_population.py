@@ -47,20 +47,45 @@ def _same_run(a: Path, b: Path) -> None:
 
 
 def test_a_population_of_every_algorithm_equals_the_runs_alone(tmp_path):
-    """Five runs in one env of 5 x 2 envs: MAA2C, MAPPO, MAACKTR, and LDPD on two seeds (the
-    teacher's schedule and its Safety Checker's noise per run): bit for bit as alone."""
-    runs = [("maa2c", 0), ("mappo", 2000), ("maacktr", 0), ("ldpd", 0), ("ldpd", 2021)]
-    cfgs = [compose_config(BASE + [f"algo={a}", f"seed={s}"]) for a, s in runs]
-    dirs = [tmp_path / f"pop_{a}_{s}" for a, s in runs]
-    results = train_population(cfgs, dirs)
-    for (a, s), d, r in zip(runs, dirs, results):
-        alone = tmp_path / f"alone_{a}_{s}"
-        got = Trainer(compose_config(BASE + [f"algo={a}", f"seed={s}"]), alone).train()
-        assert json.dumps(got, sort_keys=True) == json.dumps(r, sort_keys=True)  # NaN PET too
-        _same_run(d, alone)
-    assert json.loads((dirs[3] / "eval.json").read_text())["teacher_model"] == "ldpd_expert/v1"
+    """Five runs as two populations, each in one env of K x 2 envs, bit for bit as alone:
+    MAA2C, MAPPO and MAACKTR (plain actors: one stacked forward for the three), and LDPD on
+    two seeds (the teacher acting: each run's own policy; the teacher's schedule and its
+    Safety Checker's noise per run)."""
+    populations = [[("maa2c", 0), ("mappo", 2000), ("maacktr", 0)], [("ldpd", 0), ("ldpd", 2021)]]
+    for runs in populations:
+        cfgs = [compose_config(BASE + [f"algo={a}", f"seed={s}"]) for a, s in runs]
+        dirs = [tmp_path / f"pop_{a}_{s}" for a, s in runs]
+        results = train_population(cfgs, dirs)
+        for (a, s), d, r in zip(runs, dirs, results):
+            alone = tmp_path / f"alone_{a}_{s}"
+            got = Trainer(compose_config(BASE + [f"algo={a}", f"seed={s}"]), alone).train()
+            assert json.dumps(got, sort_keys=True) == json.dumps(r, sort_keys=True)  # NaN PET
+            _same_run(d, alone)
+    ldpd0, ldpd2021 = tmp_path / "pop_ldpd_0", tmp_path / "pop_ldpd_2021"
+    assert json.loads((ldpd0 / "eval.json").read_text())["teacher_model"] == "ldpd_expert/v1"
     # the two LDPD runs were taught with their own seeds: not the same run twice
-    assert _rows(dirs[3])[1]["train_reward"] != _rows(dirs[4])[1]["train_reward"]
+    assert _rows(ldpd0)[1]["train_reward"] != _rows(ldpd2021)[1]["train_reward"]
+
+
+def test_plain_actors_of_a_population_act_in_one_stacked_forward(tmp_path):
+    """The stacked path is taken for plain actors and gives each run's logits as its own
+    actor computes them on its envs, bit for bit."""
+    import torch
+
+    from ldpd.students.networks import ActorNet, StackedActors
+
+    torch.manual_seed(0)
+    nets = [ActorNet((5, 7), 5, [64, 64]) for _ in range(3)]
+    stacked = StackedActors(nets)
+    obs = torch.randn(3 * 2, 4, 5, 7)  # 3 runs x 2 envs, 4 agent slots
+    got = stacked.logits(obs)
+    for k, net in enumerate(nets):
+        assert torch.equal(got[2 * k:2 * k + 2], net(obs[2 * k:2 * k + 2]))
+    with torch.no_grad():  # an optimiser step in place: the stacked weights follow
+        nets[1].net[0].weight.add_(0.5)
+    moved = nets[1](obs[2:4])
+    assert torch.equal(stacked.logits(obs)[2:4], moved) and not torch.equal(moved, got[2:4])
+    assert not StackedActors.compatible([nets[0], ActorNet((5, 7), 5, [32])])
 
 
 def test_runs_that_cannot_share_an_env_are_refused():

@@ -37,7 +37,7 @@ from ldpd.loggers import CSVLogger, Loggers, WandbLogger
 from ldpd.record import RunRecorder
 from ldpd.students.algorithms import make_algorithm
 from ldpd.students.distill import kl_weight
-from ldpd.students.networks import make_actor, make_critic
+from ldpd.students.networks import StackedActors, make_actor, make_critic
 from ldpd.teacher.teacher import make_safety_checker
 from ldpd.teacher.transform import make_teacher
 from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ACTION_MASK, ALIVE, DONE, EPISODE, LOGITS,
@@ -520,6 +520,20 @@ class RNGStreams:
         finally:
             self.save()
 
+    @contextlib.contextmanager
+    def torch_active(self):
+        """Only torch's streams (~4 us against ~130 us for all four): for code that draws from
+        nothing else, such as a policy's sampling."""
+        t, n, p, c = self.state
+        torch.set_rng_state(t)
+        if c is not None:
+            torch.cuda.set_rng_state_all(c)
+        try:
+            yield
+        finally:
+            self.state = (torch.get_rng_state(), n, p,
+                          torch.cuda.get_rng_state_all() if c is not None else None)
+
 
 class PopulationPolicy(TensorDictModuleBase):
     """The collector's policy for a population: run k's policy acts on its ``size`` envs of
@@ -532,12 +546,19 @@ class PopulationPolicy(TensorDictModuleBase):
         self.size = int(size)
         self.in_keys = list(self.policies[0].in_keys)
         self.out_keys = list(self.policies[0].out_keys)
+        # Plain actors of one architecture (no shield, no teacher acting): one stacked forward
+        # and one distribution for all runs, and only the draws per run, in its own stream.
+        nets = [p.module[0].module if type(p) is ProbabilisticActor else None
+                for p in self.policies]
+        self.stacked = StackedActors(nets) if StackedActors.compatible(nets) else None
 
     def forward(self, td):
+        sampling = interaction_type() == InteractionType.RANDOM
+        if sampling and self.stacked is not None:
+            return self._stacked_forward(td)
         n = self.size
         # only what a policy reads is sliced (the step's tensordict holds much more)
         sub = td.select(*self.in_keys, ALIVE, TEACHER_ACTION, TEACHER_VALID, strict=False)
-        sampling = interaction_type() == InteractionType.RANDOM
         obs, mask = td.get(OBSERVATION), td.get(ACTION_MASK)
         parts: dict = {key: [] for key in self.out_keys}
         for k, (t, policy) in enumerate(zip(self.trainers, self.policies)):
@@ -557,6 +578,26 @@ class PopulationPolicy(TensorDictModuleBase):
                 parts[key].append(out[key])
         for key, values in parts.items():
             td.set(key, torch.cat(values, 0))
+        return td
+
+    def _stacked_forward(self, td):
+        """What the loop above computes, with the per-run work cut to the draw: the logits
+        and the masked distribution are row-wise the same for all runs at once, and
+        ``Categorical.sample`` is one ``multinomial`` over the rows of the probabilities,
+        made here on each run's rows in that run's torch stream."""
+        n = self.size
+        logits = self.stacked.logits(td.get(OBSERVATION))
+        dist = MaskedCategorical(logits=logits, mask=td.get(ACTION_MASK))
+        probs = dist.probs
+        rows = probs.reshape(len(self.trainers), -1, probs.shape[-1])
+        draws = []
+        for k, t in enumerate(self.trainers):
+            with (t.rng.torch_active() if t.rng is not None else contextlib.nullcontext()):
+                draws.append(torch.multinomial(rows[k], 1, True).T)
+        action = torch.cat(draws, 1).reshape(probs.shape[:-1])
+        td.set(LOGITS, logits)
+        td.set(ACTION, action)
+        td.set(ACTION_LOG_PROB, dist.log_prob(action))
         return td
 
 

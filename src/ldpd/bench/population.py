@@ -7,6 +7,8 @@ every 200 episodes and its MCAP recording included; MAA2C), each run ``--episode
 K runs differ by seed. Prints wall time, training frames/s and the ratio
 ``K x wall(alone) / wall(population)``: how many separate runs' time a population saves.
 ``--device cuda`` puts students and simulator on the GPU (``bench.devicecheck`` runs this too).
+First, the population policy's step alone (K actors x 8 envs x 5 agent slots): the per-run loop
+against the stacked forward (``ldpd.students.networks.StackedActors``), in the same run.
 """
 
 from __future__ import annotations
@@ -38,11 +40,49 @@ def population_wall(k: int, episodes: int, device: str = "cpu", algo: str = "maa
     return wall, frames
 
 
+def policy_step_ms(k: int, stacked: bool, steps: int = 300) -> float:
+    """Milliseconds per collector step of a population's policy (K MAA2C actors, 8 envs each,
+    sampling), through the stacked forward or the per-run loop."""
+    import torch
+    from tensordict import TensorDict
+    from tensordict.nn import InteractionType, set_interaction_type
+
+    from ldpd.students.networks import make_actor
+    from ldpd.trainer import PopulationPolicy, RNGStreams
+    from ldpd.vocab import ACTION_MASK, OBSERVATION
+
+    class _Run:  # what PopulationPolicy reads of a trainer
+        def __init__(self):
+            self.actor, self.rng = make_actor((7, 5), 5, [128, 128]), RNGStreams()
+
+        def _policy(self):
+            return self.actor
+
+        def streams(self):
+            return self.rng.active()
+
+    policy = PopulationPolicy([_Run() for _ in range(k)], 8)
+    if not stacked:
+        policy.stacked = None
+    td = TensorDict({OBSERVATION: torch.randn(k * 8, 5, 7, 5),
+                     ACTION_MASK: torch.ones(k * 8, 5, 5, dtype=torch.bool)}, [k * 8])
+    with set_interaction_type(InteractionType.RANDOM):
+        policy(td)
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            policy(td)
+    return (time.perf_counter() - t0) / steps * 1e3
+
+
 @section("population")
 def bench_population(args) -> None:
     ks = [int(x) for x in str(getattr(args, "population_k", "1,12")).split(",")]
     episodes = int(getattr(args, "episodes", 160))
     device = str(getattr(args, "device", "cpu"))
+    k = max(ks)
+    loop, fused = policy_step_ms(k, False), policy_step_ms(k, True)
+    print(f"population policy step, K={k} x 8 envs: per-run loop {loop:.2f} ms, stacked "
+          f"{fused:.2f} ms ({loop / fused:.1f}x)")
     print(f"population: MAA2C, experiment=paper env.num_envs=8, {episodes} episodes per run, "
           f"device={device}")
     print(f"{'K':>4} {'wall s':>8} {'frames/s':>9} {'x alone':>8}")

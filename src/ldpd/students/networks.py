@@ -71,3 +71,46 @@ def make_actor(obs_shape, n_actions: int, hidden: list[int]) -> ProbabilisticAct
 def make_critic(state_shape, obs_shape, hidden: list[int]) -> TensorDictModule:
     return TensorDictModule(CentralCritic(state_shape, obs_shape, hidden),
                             in_keys=["state", ACTOR_KEYS["obs"]], out_keys=[ACTOR_KEYS["value"]])
+
+
+class StackedActors:
+    """The logits of K actors of one architecture in one pass: each layer is one ``baddbmm``
+    over the K weight matrices stacked (restacked only after an optimiser step changed them).
+    On a CPU the per-slice products are the ones ``nn.Linear`` computes for each actor alone,
+    bit for bit (a population test compares whole runs), and a population's step pays one
+    call per layer instead of K."""
+
+    def __init__(self, nets: list[ActorNet]):
+        self.layers = [[seq[i] for seq in (n.net for n in nets)]
+                       for i in range(len(nets[0].net))]
+        self._key = None
+        self._stacked: list = []
+
+    @staticmethod
+    def compatible(nets: list[nn.Module]) -> bool:
+        if not nets or not all(type(n) is ActorNet for n in nets):
+            return False
+        shape = [(type(m), getattr(m, "weight", torch.empty(0)).shape) for m in nets[0].net]
+        return all([(type(m), getattr(m, "weight", torch.empty(0)).shape) for m in n.net] == shape
+                   for n in nets[1:])
+
+    def _weights(self) -> list:
+        params = [p for layer in self.layers for m in layer for p in m.parameters()]
+        key = tuple((id(p), p._version) for p in params)  # in-place steps bump _version
+        if key != self._key:
+            self._stacked = [
+                (torch.stack([m.weight.detach() for m in layer]).transpose(1, 2),
+                 torch.stack([m.bias.detach() for m in layer]).unsqueeze(1))
+                if isinstance(layer[0], nn.Linear) else None for layer in self.layers]
+            self._key = key
+        return self._stacked
+
+    @torch.no_grad()
+    def logits(self, obs: torch.Tensor) -> torch.Tensor:
+        """obs [K * n, A, Ko, F] (actor k's n envs in block k) -> logits [K * n, A, 5]."""
+        K = len(self.layers[0])
+        lead = obs.shape[:-2]
+        x = obs.flatten(-2).reshape(K, -1, obs.shape[-2] * obs.shape[-1])
+        for layer, w in zip(self.layers, self._weights()):
+            x = torch.baddbmm(w[1], x, w[0]) if w is not None else layer[0](x)
+        return x.reshape(*lead, x.shape[-1])

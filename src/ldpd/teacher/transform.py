@@ -204,9 +204,14 @@ class TeacherTransform(Transform):
             return 0
         A, n = self.n_agents, self._n_envs
         ticket = batch.get(TEACHER_TICKET).reshape(-1, A)[:, 0].cpu()  # one per env-step row
-        codes = torch.unique(ticket[ticket >= 0]).tolist()
-        if not codes:
+        ticketed = (ticket >= 0).nonzero().reshape(-1)
+        if not ticketed.numel():
             return 0
+        # the rows of each ticket in one sort, not one scan of the batch per ticket
+        uniq, inv = torch.unique(ticket[ticketed], return_inverse=True)
+        codes = uniq.tolist()
+        rows_of = torch.split(ticketed[torch.argsort(inv, stable=True)],
+                              torch.bincount(inv, minlength=len(codes)).tolist())
         jobs = sorted({c // n for c in codes})
         if wait_s > 0:
             wait_futures([self._jobs[j] for j in jobs if j in self._jobs], timeout=wait_s)
@@ -215,10 +220,9 @@ class TeacherTransform(Transform):
                 ("action", "probs", "valid", "corrected")}
         flat = {k: v.reshape(-1, A, *v.shape[batch.ndim + 1:]) for k, v in cols.items()}
         late = 0
-        for c in codes:
+        for c, rows in zip(codes, rows_of):
             job, b = divmod(c, n)
             fut = self._jobs.get(job)
-            rows = (ticket == c).nonzero().reshape(-1)
             n_alive = int(alive[rows].sum())
             counts = self.label_counts[self._group(b)]
             counts["labels_async"] += n_alive

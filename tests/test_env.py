@@ -147,6 +147,27 @@ def test_episode_runs_to_horizon_with_metrics():
     assert 20.0 < info["avg_speed"] < 27.5
 
 
+@pytest.mark.parametrize("limit, slowest, fastest", [(20.0, 19.0, 20.05), (30.0, 23.0, 27.0)])
+def test_hv_cruise_speed_is_capped_by_the_lane_speed_limit(limit, slowest, fastest):
+    """highway-env 1.12.1's IDM clips an HV's target (its initial 25-27 m/s) to the lane's
+    speed limit; the lineage's did not. A lone HV on the main road, 8 s (40 decisions) in:
+    at the default 20 m/s it has slowed to the limit; at 30 it stays near its initial speed
+    (above 23 m/s; a CAV ahead may hold it a little)."""
+    env = make(scenario=1, cav_range=[1, 1], hv_range=[1, 1], speed_limit=limit)
+    checked = 0
+    for seed in range(6):
+        env.reset(seed=seed)
+        hv = [v for v in env.road.vehicles if v not in env.cavs][0]
+        v0 = hv.speed
+        for _ in range(40):
+            env.step(np.array([IDLE]))
+        if hv.crashed or hv not in env.road.vehicles or hv.lane_index[0] not in ("a", "b"):
+            continue  # only an HV that cruised on the main road says what IDM aims at
+        assert slowest <= hv.speed <= min(fastest, v0 + 0.05), (seed, v0, hv.speed)
+        checked += 1
+    assert checked >= 3
+
+
 def test_vehicle_leaving_the_road():
     env = make(scenario=1, cav_range=[2, 2], hv_range=[0, 0])
     env.reset(seed=0)

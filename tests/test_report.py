@@ -44,6 +44,9 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     _run(tmp_path / "runs", "ldpd_student", "ldpd", 0, 99.0, 1.0,
          teaching={"execute": "student"})
     _run(tmp_path / "runs", "zz_maa2c_0_again", "maa2c", 0, 1000.0, 0.0)  # a repeat of seed 0
+    # another env (the lineage's HV speeds) is another row, never pooled with the default's
+    _run(tmp_path / "runs", "maa2c_limit30", "maa2c", 0, 55.0, 1.0,
+         env={"num_envs": 1, "overrides": {"speed_limit": 30}})
     ev = tmp_path / "runs" / "expert_s1_easy"
     ev.mkdir()
     (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
@@ -57,6 +60,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "zz_maa2c_0_again (repeats" in text and "1 repeats of a run (not counted)" in text
     assert "| easy | Ours (ldpd) | 70.00 ± 24.84 (n=3) / 80.44 |" in text
     assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in text  # a variant row
+    assert "maa2c[env.speed_limit=30] | 55.00 (n=1) / 67.52" in text
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
     assert "| 1 | Students (ldpd) | 100% ± 0 (n=3) / 100% |" in text
     assert "| 1 | Ours: LDPD students (ldpd[teaching.execute=student]) | 100% (n=1) / 100% |" in text

@@ -35,7 +35,8 @@ METHODS = ("maa2c", "mappo", "maacktr", "ldpd")
 VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0,
                 "teaching.episodes": 2000, "teaching.labels": "sync",
                 "train.update_schedule": "episode", "safety.students": False,
-                "teacher.model": "ldpd_expert/v1", "teacher.query": "every"}
+                "teacher.model": "ldpd_expert/v1", "teacher.query": "every",
+                "teacher.expert.cruise_speed": 25.0, "teacher.expert.time_gap": 1.0}
 
 # ---------------------------------------------------------------------- the paper's numbers
 # Table I: success rate (%) by scenario, model, density
@@ -124,6 +125,9 @@ def method_name(cfg: dict) -> str:
             v = LEGACY[key](cfg)
         if v is not None and v != default:
             extra.append(f"{key}={v}")
+    # any change to the env itself (e.g. env.overrides.speed_limit=30) is another experiment
+    overrides = _get(cfg, "env.overrides") or {}
+    extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides)]
     return name + (f"[{','.join(extra)}]" if extra else "")
 
 

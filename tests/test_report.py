@@ -52,6 +52,13 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
                                               "density": "easy", "seed": 0, "reward": 40.0,
                                               "success_rate": 0.96, "collision_rate": 0.04}))
+    fast = tmp_path / "runs" / "expert_fast_s1_easy"  # the expert in another env: its own row
+    fast.mkdir()
+    (fast / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
+                                                "density": "easy", "seed": 0, "reward": 62.0,
+                                                "success_rate": 0.5, "collision_rate": 0.0}))
+    (fast / "config.yaml").write_text(yaml.safe_dump({"env": {"overrides": {"speed_limit": 30}},
+                                                      "teacher": {"expert": {"time_gap": 0.6}}}))
     out = tmp_path / "report"
     path = report([tmp_path / "runs"], out)
     text = path.read_text()
@@ -62,6 +69,8 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in text  # a variant row
     assert "maa2c[env.speed_limit=30] | 55.00 (n=1) / 67.52" in text
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
+    assert ("| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6,env.speed_limit=30]) | "
+            "50% (n=1) / 98% |") in text
     assert "| 1 | Students (ldpd) | 100% ± 0 (n=3) / 100% |" in text
     assert "| 1 | Ours: LDPD students (ldpd[teaching.execute=student]) | 100% (n=1) / 100% |" in text
     rows = list(csv.DictReader((out / "table2.csv").open()))

@@ -114,12 +114,18 @@ LEGACY = {"train.update_schedule": lambda cfg: "batch" if (_get(cfg, "env.num_en
           else "episode"}
 
 
-def method_name(cfg: dict) -> str:
-    name = str(_get(cfg, "algo.name"))
+def variant_suffix(cfg: dict, name: str) -> str:
+    """``[key=value,...]`` of the settings (``VARIANT_KEYS``, any ``env.overrides``) in which a
+    run differs from the defaults; "" for none. A driver (``driver_*``) is a variant only by
+    the env and the expert's settings (an LLM driver's model has its own rows)."""
     extra = []
+    driver = name.startswith("driver_")
     for key, default in VARIANT_KEYS.items():
-        if key.startswith(("teacher.", "teaching.")) and name != "ldpd":
+        if key.startswith(("teacher.", "teaching.")) and name != "ldpd" and not (
+                driver and key.startswith("teacher.expert.")):
             continue  # the teacher's settings mean nothing without one
+        if driver and not key.startswith("teacher.expert."):
+            continue
         v = _get(cfg, key)
         if v is None and key in LEGACY:
             v = LEGACY[key](cfg)
@@ -128,7 +134,12 @@ def method_name(cfg: dict) -> str:
     # any change to the env itself (e.g. env.overrides.speed_limit=30) is another experiment
     overrides = _get(cfg, "env.overrides") or {}
     extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides)]
-    return name + (f"[{','.join(extra)}]" if extra else "")
+    return f"[{','.join(extra)}]" if extra else ""
+
+
+def method_name(cfg: dict) -> str:
+    name = str(_get(cfg, "algo.name"))
+    return name + variant_suffix(cfg, name)
 
 
 def load_runs(paths) -> list[dict]:
@@ -158,7 +169,8 @@ def load_runs(paths) -> list[dict]:
                 with (d / "metrics.csv").open() as f:
                     run["curve"] = list(csv.DictReader(f))
             else:
-                run["method"] = str(result.get("algo"))  # driver_expert, driver_llm, maa2c...
+                algo = str(result.get("algo"))  # driver_expert, driver_llm, maa2c...
+                run["method"] = algo + (variant_suffix(cfg, algo) if cfg else "")
             runs.append(run)
     # one training run per method, cell and seed: a repeat (e.g. the same run made again in a
     # population) would count a seed twice; the first in path order is kept, the rest listed
@@ -245,6 +257,17 @@ def _ldpd_methods(runs) -> list[str]:
     return found or ["ldpd"]
 
 
+def _expert_methods(evals) -> list[str]:
+    """The expert driver and each of its variants that has runs (``driver_expert`` alone when
+    none has)."""
+    found = sorted({r["method"] for r in evals if r["method"].split("[")[0] == "driver_expert"})
+    return found or ["driver_expert"]
+
+
+def _driver_label(method: str) -> str:
+    return "driver=" + method[len("driver_"):]
+
+
 def table1(runs) -> tuple[list[str], list[dict]]:
     """Success rates: LLM drivers by model name, the expert, DiLu, the LDPD students."""
     lines = ["| Scenario | Model | Easy | Medium | Hard |", "|---|---|---|---|---|"]
@@ -259,10 +282,9 @@ def table1(runs) -> tuple[list[str], list[dict]]:
                    for m in models]
         entries += [("GPT-3.5 (paper)", lambda d: [], PAPER_T1[s]["GPT-3.5"]),
                     ("GPT-4o (paper)", lambda d: [], PAPER_T1[s]["GPT-4o"]),
-                    ("offline expert (driver=expert)",
-                     lambda d: _select(evals, method="driver_expert", scenario=s, density=d),
-                     None),
-                    ]
+                    *[(f"offline expert ({_driver_label(m)})",
+                       lambda d, m=m: _select(evals, method=m, scenario=s, density=d), None)
+                      for m in _expert_methods(evals)]]
         dilu_models = sorted({str(r["eval"].get("model")) for r in evals
                               if r["method"] == "driver_dilu"}) or ["(any model)"]
         entries += [(f"DiLu-style (driver=dilu, {m})",
@@ -286,9 +308,9 @@ def table3(runs) -> tuple[list[str], list[dict]]:
     evals = [r for r in runs if r["kind"] == "eval"]
     for s in SCENARIOS:
         for label, sel, paper in (
-                ("Teacher (driver=expert)",
-                 lambda d: _select(evals, method="driver_expert", scenario=s, density=d),
-                 PAPER_T3[s]["Teacher"]),
+                *[(f"Teacher ({_driver_label(m)})",
+                   lambda d, m=m: _select(evals, method=m, scenario=s, density=d),
+                   PAPER_T3[s]["Teacher"]) for m in _expert_methods(evals)],
                 *[(f"Students ({m})",
                    lambda d, m=m: _select(runs, method=m, kind="train", scenario=s, density=d),
                    PAPER_T3[s]["Students"]) for m in _ldpd_methods(runs)]):

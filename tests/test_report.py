@@ -16,7 +16,7 @@ def _run(root, name, algo, seed, reward, success, scenario=1, density="easy", cu
     d = root / name
     d.mkdir(parents=True)
     cfg = {"algo": {"name": algo}, "scenario": scenario, "density": density, "seed": seed,
-           "env": {"num_envs": 1}, "train": {"update_schedule": "episode"},
+           "env": {"num_envs": 8}, "train": {"update_schedule": "episode"},
            "teaching": {"execute": "teacher"}, **cfg_extra}
     (d / "config.yaml").write_text(yaml.safe_dump(cfg))
     (d / "eval.json").write_text(json.dumps({
@@ -46,7 +46,10 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     _run(tmp_path / "runs", "zz_maa2c_0_again", "maa2c", 0, 1000.0, 0.0)  # a repeat of seed 0
     # another env (the lineage's HV speeds) is another row, never pooled with the default's
     _run(tmp_path / "runs", "maa2c_limit30", "maa2c", 0, 55.0, 1.0,
-         env={"num_envs": 1, "overrides": {"speed_limit": 30}})
+         env={"num_envs": 8, "overrides": {"speed_limit": 30}})
+    # one env: the paper's own schedule, whatever train.update_schedule says, a row of its own
+    _run(tmp_path / "runs", "maa2c_one_env", "maa2c", 0, 44.0, 1.0, env={"num_envs": 1},
+         train={"update_schedule": "batch"})
     ev = tmp_path / "runs" / "expert_s1_easy"
     ev.mkdir()
     (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
@@ -68,6 +71,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "| easy | Ours (ldpd) | 70.00 ± 24.84 (n=3) / 80.44 |" in text
     assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in text  # a variant row
     assert "maa2c[env.speed_limit=30] | 55.00 (n=1) / 67.52" in text
+    assert "maa2c[env.num_envs=1] | 44.00 (n=1) / 67.52" in text
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
     assert ("| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6,env.speed_limit=30]) | "
             "50% (n=1) / 98% |") in text

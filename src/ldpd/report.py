@@ -34,7 +34,7 @@ METHODS = ("maa2c", "mappo", "maacktr", "ldpd")
 #: settings that make a run a variant of its method (default values are not named)
 VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0,
                 "teaching.episodes": 2000, "teaching.labels": "sync",
-                "train.update_schedule": "episode", "safety.students": False,
+                "train.update_schedule": "episode", "env.num_envs": 8, "safety.students": False,
                 "teacher.model": "ldpd_expert/v1", "teacher.query": "every",
                 "teacher.expert.cruise_speed": 25.0, "teacher.expert.time_gap": 1.0}
 
@@ -129,6 +129,8 @@ def variant_suffix(cfg: dict, name: str) -> str:
         v = _get(cfg, key)
         if v is None and key in LEGACY:
             v = LEGACY[key](cfg)
+        if key == "train.update_schedule" and _get(cfg, "env.num_envs") == 1:
+            continue  # with one env both schedules are one update per episode
         if v is not None and v != default:
             extra.append(f"{key}={v}")
     # any change to the env itself (e.g. env.overrides.speed_limit=30) is another experiment

@@ -1,0 +1,9 @@
+- experiment=paper
+- train.episodes=5000
+- algo=maa2c
+- scenario=1
+- density=easy
+- env.num_envs=1
+- seed=2000
+- train.update_schedule=episode
+- train.progress=log

@@ -254,7 +254,7 @@ def test_ldpd_batched_smoke_run_matches_pinned(tmp_path):
     args = (PINNED / "ldpd_batched2_s2m" / "command.txt").read_text().split()[4:]
     assert args[0] == "algo=ldpd"
     # pinned when evaluations ran on highway-env (batched evaluation agrees to ~1e-16: below)
-    # and one update per batch, as then (train.update_schedule=episode is the default now)
+    # and one update per batch (the default again since the schedule study)
     assert_matches_pinned(train(tmp_path, "ldpd", *args, "eval.backend=highway",
                                 "train.update_schedule=batch"), "ldpd_batched2_s2m")
 

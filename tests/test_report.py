@@ -16,7 +16,7 @@ def _run(root, name, algo, seed, reward, success, scenario=1, density="easy", cu
     d = root / name
     d.mkdir(parents=True)
     cfg = {"algo": {"name": algo}, "scenario": scenario, "density": density, "seed": seed,
-           "env": {"num_envs": 8}, "train": {"update_schedule": "episode"},
+           "env": {"num_envs": 8}, "train": {"update_schedule": "batch"},
            "teaching": {"execute": "teacher"}, **cfg_extra}
     (d / "config.yaml").write_text(yaml.safe_dump(cfg))
     (d / "eval.json").write_text(json.dumps({
@@ -49,7 +49,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
          env={"num_envs": 8, "overrides": {"speed_limit": 30}})
     # one env: the paper's own schedule, whatever train.update_schedule says, a row of its own
     _run(tmp_path / "runs", "maa2c_one_env", "maa2c", 0, 44.0, 1.0, env={"num_envs": 1},
-         train={"update_schedule": "batch"})
+         train={"update_schedule": "episode"})
     ev = tmp_path / "runs" / "expert_s1_easy"
     ev.mkdir()
     (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,

@@ -9,8 +9,8 @@ from ldpd.trainer import Trainer
 @pytest.mark.parametrize("schedule, shapes", [("episode", [(1, 50)] * 3), ("batch", [(3, 50)])])
 def test_update_schedule_one_update_per_episode_at_any_num_envs(tmp_path, schedule, shapes):
     """The paper's A2C updates once per 100-step episode: with env.num_envs=3 a batch of 3 x 50
-    steps makes three updates, one on each env's steps (train.update_schedule=episode, the
-    default); batch makes one."""
+    steps makes three updates, one on each env's steps (train.update_schedule=episode); batch,
+    the default, makes one."""
     cfg = compose_config(["experiment=smoke", "env.num_envs=3", "train.progress=none",
                           "train.episodes=1", f"train.update_schedule={schedule}"])
     t = Trainer(cfg, tmp_path / schedule)

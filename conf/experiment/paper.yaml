@@ -1,8 +1,9 @@
 # @package _global_
 # The paper's budget: 20 000 episodes, 3 evaluation episodes every 200, 30 final seeds.
-# Eight episodes are collected at a time (env.num_envs=8) and the students still update once per
-# episode (train.update_schedule=episode), as the paper's A2C does: one run takes ~20-30 min of
-# one core on the batched backend, against ~1.5-3 h with one env at a time (~190 frames/s).
+# Eight episodes are collected at a time (env.num_envs=8), one update per batch of eight (the
+# default train.update_schedule=batch): one run takes ~20-30 min of one core on the batched
+# backend. The paper's own schedule, one env and one update per episode, is env.num_envs=1
+# (~1.5-3 h a run here); by episode 5 000 it did no better (results/schedule_s1_easy_quarter).
 experiment: paper
 train:
   episodes: 20000

@@ -71,10 +71,13 @@ class EnvConfig:
 class TrainConfig:
     episodes: int = 20000
     steps_per_batch: int = 100  # per env: on-policy batches of one episode
-    # episode: one update per env of the batch, on that env's steps_per_batch steps (the
-    # paper's A2C updates once per 100-step episode, at any env.num_envs); batch: one update
-    # on the whole batch (num_envs x fewer updates)
-    update_schedule: str = "episode"
+    # batch: one update on the whole batch of num_envs episodes; episode: one update per env
+    # of the batch, on that env's steps_per_batch steps. With one env both are the paper's one
+    # update per 100-step episode. With 8, `episode` makes eight updates on data the policy of
+    # before the first collected (A2C is on-policy): at the paper's budget it ended worse for
+    # MAA2C and LDPD (results/README.md), and one env did no better than `batch` at 8 by
+    # episode 5 000 (results/schedule_s1_easy_quarter). So `batch` is the default.
+    update_schedule: str = "batch"
     eval_every: int = 200
     eval_episodes: int = 3
     max_minutes: Optional[float] = None  # stop early (the run stays resumable)

@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=maacktr
+- scenario=1
+- density=easy
+- env.num_envs=8
+- seed=2000
+- train.update_schedule=batch
+- train.progress=log

@@ -1,0 +1,12 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- env.num_envs=8
+- seed=0
+- train.update_schedule=batch
+- +env.overrides.speed_limit=30
+- teaching.execute=student
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- train.progress=log

@@ -49,7 +49,10 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
          env={"num_envs": 8, "overrides": {"speed_limit": 30}})
     # one env: the paper's own schedule, whatever train.update_schedule says, a row of its own
     _run(tmp_path / "runs", "maa2c_one_env", "maa2c", 0, 44.0, 1.0, env={"num_envs": 1},
-         train={"update_schedule": "episode"})
+         train={"update_schedule": "episode", "episodes": 20000})
+    # a shorter budget next to the paper's: its own row, not a repeat of seed 0
+    _run(tmp_path / "runs", "maa2c_quarter", "maa2c", 0, 33.0, 1.0,
+         train={"update_schedule": "batch", "episodes": 5000})
     ev = tmp_path / "runs" / "expert_s1_easy"
     ev.mkdir()
     (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
@@ -72,6 +75,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in text  # a variant row
     assert "maa2c[env.speed_limit=30] | 55.00 (n=1) / 67.52" in text
     assert "maa2c[env.num_envs=1] | 44.00 (n=1) / 67.52" in text
+    assert "maa2c[train.episodes=5000] | 33.00 (n=1) / 67.52" in text
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
     assert ("| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6,env.speed_limit=30]) | "
             "50% (n=1) / 98% |") in text

@@ -174,6 +174,18 @@ def load_runs(paths) -> list[dict]:
                 algo = str(result.get("algo"))  # driver_expert, driver_llm, maa2c...
                 run["method"] = algo + (variant_suffix(cfg, algo) if cfg else "")
             runs.append(run)
+    # runs of several budgets in one report: each budget but the largest is its own row (one
+    # budget, e.g. all of a reproduce at budget=quarter, needs no label)
+    budgets = {_get(r["cfg"], "train.episodes") for r in runs if r["kind"] == "train"}
+    budgets.discard(None)
+    if len(budgets) > 1:
+        top = max(budgets)
+        for r in runs:
+            n = _get(r["cfg"], "train.episodes") if r["kind"] == "train" else None
+            if n is not None and n != top:
+                m = r["method"]
+                tag = f"train.episodes={n}"
+                r["method"] = m[:-1] + f",{tag}]" if m.endswith("]") else f"{m}[{tag}]"
     # one training run per method, cell and seed: a repeat (e.g. the same run made again in a
     # population) would count a seed twice; the first in path order is kept, the rest listed
     seen_keys: dict = {}
@@ -367,7 +379,12 @@ def curves(runs, out: Path, key: str = "eval_reward", window: int = 10) -> Path 
     train = [r for r in runs if r["kind"] == "train" and r.get("curve")]
     if not train:
         return None
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8), sharex=False)
+    methods = sorted({r["method"] for r in train})
+    colours = plt.get_cmap("tab20" if len(methods) > 10 else "tab10")
+    colour = {m: colours(k % colours.N) for k, m in enumerate(methods)}  # one per method
+    legend_rows = -(-len(methods) // 2)
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8 + 0.22 * legend_rows), sharex=False)
+    handles: dict = {}
     for i, s in enumerate(SCENARIOS):
         for j, d in enumerate(DENSITIES):
             ax = axes[i][j]
@@ -381,22 +398,26 @@ def curves(runs, out: Path, key: str = "eval_reward", window: int = 10) -> Path 
                 grid = np.linspace(0, end, max(2, min(len(x) for x in xs)))
                 stack = np.stack([np.interp(grid, x, _smooth(y, window)) for x, y in zip(xs, ys)])
                 mean = stack.mean(0)
-                ax.plot(grid, mean, label=f"{m} (n={len(rs)})")
+                (line,) = ax.plot(grid, mean, color=colour[m])
+                handles.setdefault(m, (line, []))[1].append(len(rs))
                 if len(rs) > 1:
                     n = len(rs)
                     half = _T95[n - 2] * stack.std(0, ddof=1) / math.sqrt(n)
-                    ax.fill_between(grid, mean - half, mean + half, alpha=0.2)
+                    ax.fill_between(grid, mean - half, mean + half, alpha=0.12,
+                                    color=colour[m])
             ax.set_title(f"scenario {s}, {d}")
             if sel:
                 ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(
                     lambda v, _: f"{v / 1000:.0f}k" if v else "0"))
             ax.set_xlabel(f"training episode (mean of the last {window} points)")
             ax.set_ylabel(key.replace("_", " "))
-            if sel:
-                ax.legend(fontsize=7)
-            else:
+            if not sel:
                 ax.text(0.5, 0.5, "missing", ha="center", va="center", transform=ax.transAxes)
-    fig.tight_layout()
+    # one legend for all panels, below them (seeds per panel where a method has runs)
+    labels = [f"{m} (n={'/'.join(map(str, ns))})" for m, (_, ns) in handles.items()]
+    fig.legend([h for h, _ in handles.values()], labels, loc="lower center", ncol=2,
+               fontsize=8, frameon=False)
+    fig.tight_layout(rect=(0, 0.22 * legend_rows / (8 + 0.22 * legend_rows) + 0.01, 1, 1))
     path = out / f"fig4_{key.replace('eval_', '').replace('_rate', '')}.png"
     fig.savefig(path, dpi=100)
     plt.close(fig)

@@ -1,0 +1,9 @@
+- experiment=paper
+- train.episodes=5000
+- algo=maa2c
+- scenario=1
+- density=easy
+- env.num_envs=8
+- seed=2000
+- train.update_schedule=batch
+- train.progress=log

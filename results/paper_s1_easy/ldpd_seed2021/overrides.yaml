@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- env.backend=batched
+- env.num_envs=8
+- seed=2021
+- train.progress=log

@@ -1,0 +1,7 @@
+- driver=expert
+- scenario=2
+- density=easy
+- record.enabled=false
+- +env.overrides.speed_limit=30
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6

@@ -1,0 +1,5 @@
+- driver=expert
+- scenario=2
+- density=easy
+- record.enabled=false
+- +env.overrides.speed_limit=30

@@ -1,0 +1,9 @@
+- experiment=paper
+- algo=mappo
+- scenario=1
+- density=easy
+- env.num_envs=8
+- seed=2021
+- train.update_schedule=batch
+- +env.overrides.speed_limit=30
+- train.progress=log

@@ -67,23 +67,58 @@ def test_a_population_of_every_algorithm_equals_the_runs_alone(tmp_path):
     assert _rows(ldpd0)[1]["train_reward"] != _rows(ldpd2021)[1]["train_reward"]
 
 
-def test_plain_actors_of_a_population_act_in_one_stacked_forward(tmp_path):
-    """The stacked path is taken for plain actors and gives each run's logits as its own
-    actor computes them on its envs, bit for bit."""
+def test_plain_actors_of_a_population_act_in_one_stacked_forward():
+    """PopulationPolicy takes the stacked path for plain actors, and it gives what the per-run
+    loop gives (logits, actions, log-probs) from the same random streams, bit for bit; the
+    stacked weights follow an optimiser step made in place."""
     import torch
+    from tensordict import TensorDict
+    from tensordict.nn import InteractionType, set_interaction_type
 
-    from ldpd.students.networks import ActorNet, StackedActors
+    from ldpd.students.networks import ActorNet, StackedActors, make_actor
+    from ldpd.trainer import PopulationPolicy, RNGStreams
+    from ldpd.vocab import ACTION, ACTION_LOG_PROB, ACTION_MASK, LOGITS, OBSERVATION
 
-    torch.manual_seed(0)
-    nets = [ActorNet((5, 7), 5, [64, 64]) for _ in range(3)]
+    class Run:  # what PopulationPolicy reads of a trainer
+        def __init__(self, seed):
+            torch.manual_seed(seed)
+            self.actor, self.rng = make_actor((5, 7), 5, [64, 64]), RNGStreams()
+            self.device = torch.device("cpu")
+
+        def _policy(self):
+            return self.actor
+
+        def streams(self):
+            return self.rng.active()
+
+    runs = [Run(s) for s in (0, 1, 2)]
+    policy = PopulationPolicy(runs, 2)  # 3 runs x 2 envs, 4 agent slots
+    assert policy.stacked is not None
+    torch.manual_seed(9)
+    mask = torch.rand(6, 4, 5) > 0.4
+    mask[..., 1] = True  # IDLE is always allowed
+    td = TensorDict({OBSERVATION: torch.randn(6, 4, 5, 7), ACTION_MASK: mask}, [6])
+
+    def act(stacked):
+        for r, state in zip(runs, states):
+            r.rng.state = state
+        policy.stacked = stacked
+        with set_interaction_type(InteractionType.RANDOM):
+            out = policy(td.clone())
+        return [out.get(k) for k in (LOGITS, ACTION, ACTION_LOG_PROB)]
+
+    states = [r.rng.state for r in runs]
+    fast, slow = act(policy.stacked), act(None)
+    assert all(torch.equal(a, b) for a, b in zip(fast, slow))
+    assert mask.gather(-1, fast[1].unsqueeze(-1)).all()  # only allowed actions are drawn
+
+    nets = [r.actor.module[0].module for r in runs]
     stacked = StackedActors(nets)
-    obs = torch.randn(3 * 2, 4, 5, 7)  # 3 runs x 2 envs, 4 agent slots
+    obs = td.get(OBSERVATION)
     got = stacked.logits(obs)
-    for k, net in enumerate(nets):
-        assert torch.equal(got[2 * k:2 * k + 2], net(obs[2 * k:2 * k + 2]))
     with torch.no_grad():  # an optimiser step in place: the stacked weights follow
         nets[1].net[0].weight.add_(0.5)
-    moved = nets[1](obs[2:4])
+        moved = nets[1](obs[2:4])
     assert torch.equal(stacked.logits(obs)[2:4], moved) and not torch.equal(moved, got[2:4])
     assert not StackedActors.compatible([nets[0], ActorNet((5, 7), 5, [32])])
 

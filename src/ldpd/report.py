@@ -121,10 +121,11 @@ def variant_suffix(cfg: dict, name: str) -> str:
     extra = []
     driver = name.startswith("driver_")
     for key, default in VARIANT_KEYS.items():
-        if key.startswith(("teacher.", "teaching.")) and name != "ldpd" and not (
-                driver and key.startswith("teacher.expert.")):
-            continue  # the teacher's settings mean nothing without one
-        if driver and not key.startswith("teacher.expert."):
+        if driver:  # a driver trains nothing: only the expert it runs can differ
+            applies = key.startswith("teacher.expert.")
+        else:  # the teacher's settings mean nothing without one
+            applies = name == "ldpd" or not key.startswith(("teacher.", "teaching."))
+        if not applies:
             continue
         v = _get(cfg, key)
         if v is None and key in LEGACY:

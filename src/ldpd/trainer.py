@@ -548,9 +548,12 @@ class PopulationPolicy(TensorDictModuleBase):
         self.out_keys = list(self.policies[0].out_keys)
         # Plain actors of one architecture (no shield, no teacher acting): one stacked forward
         # and one distribution for all runs, and only the draws per run, in its own stream.
+        # CPU only: there baddbmm's slices are nn.Linear's products bit for bit; on a GPU the
+        # batched kernel may sum in another order, and a population promises exact runs.
         nets = [p.module[0].module if type(p) is ProbabilisticActor else None
                 for p in self.policies]
-        self.stacked = StackedActors(nets) if StackedActors.compatible(nets) else None
+        on_cpu = all(t.device.type == "cpu" for t in trainers)
+        self.stacked = StackedActors(nets) if on_cpu and StackedActors.compatible(nets) else None
 
     def forward(self, td):
         sampling = interaction_type() == InteractionType.RANDOM
@@ -585,7 +588,6 @@ class PopulationPolicy(TensorDictModuleBase):
         and the masked distribution are row-wise the same for all runs at once, and
         ``Categorical.sample`` is one ``multinomial`` over the rows of the probabilities,
         made here on each run's rows in that run's torch stream."""
-        n = self.size
         logits = self.stacked.logits(td.get(OBSERVATION))
         dist = MaskedCategorical(logits=logits, mask=td.get(ACTION_MASK))
         probs = dist.probs

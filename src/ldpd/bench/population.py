@@ -54,6 +54,7 @@ def policy_step_ms(k: int, stacked: bool, steps: int = 300) -> float:
     class _Run:  # what PopulationPolicy reads of a trainer
         def __init__(self):
             self.actor, self.rng = make_actor((7, 5), 5, [128, 128]), RNGStreams()
+            self.device = torch.device("cpu")
 
         def _policy(self):
             return self.actor

@@ -37,11 +37,15 @@ def rows(run_dir: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
+# highway-env itself (the pinned numbers below were made on it; the default is batched), and its
+# 20 m/s lanes (the pins predate env.speed_limit=30)
+HIGHWAY = ("env.backend=highway", "env.speed_limit=20")
+
+
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("runs")
-    # highway-env itself (the pinned numbers below were made on it; the default is batched)
-    return tmp, {algo: train(tmp, algo, f"algo={algo}", "env.backend=highway")
+    return tmp, {algo: train(tmp, algo, f"algo={algo}", *HIGHWAY)
                  for algo in ("maa2c", "mappo", "maacktr")}
 
 
@@ -65,9 +69,9 @@ def test_smoke_run_writes_the_run_directory(runs, algo):
 
 def test_same_seed_same_eval_json(runs):
     tmp, dirs = runs
-    again = train(tmp, "maa2c_again", "algo=maa2c", "env.backend=highway")
+    again = train(tmp, "maa2c_again", "algo=maa2c", *HIGHWAY)
     assert (again / "eval.json").read_text() == (dirs["maa2c"] / "eval.json").read_text()
-    other = train(tmp, "maa2c_seed1", "algo=maa2c", "seed=1", "env.backend=highway")
+    other = train(tmp, "maa2c_seed1", "algo=maa2c", "seed=1", *HIGHWAY)
     assert (other / "eval.json").read_text() != (dirs["maa2c"] / "eval.json").read_text()
 
 
@@ -210,6 +214,8 @@ def test_checkpoint_scores_the_same_on_both_backends(runs):
         results[backend] = json.loads((out / "eval.json").read_text())
     h, b = results["highway"], results["batched"]
     assert b["backend"] == "batched" and b["episodes"] == h["episodes"] == 4
+    # among the HVs it was trained with (env.speed_limit=20), not today's default 30
+    assert h["trained_on"]["speed_limit"] == b["trained_on"]["speed_limit"] == 20.0
     # both from the envs' float64 arrays (episode_end): equal but for summation order
     assert b["success_rate"] == h["success_rate"] and b["collision_rate"] == h["collision_rate"]
     assert b["reward"] == pytest.approx(h["reward"], rel=1e-12)
@@ -256,7 +262,8 @@ def test_ldpd_batched_smoke_run_matches_pinned(tmp_path):
     # pinned when evaluations ran on highway-env (batched evaluation agrees to ~1e-16: below)
     # and one update per batch (the default again since the schedule study)
     assert_matches_pinned(train(tmp_path, "ldpd", *args, "eval.backend=highway",
-                                "train.update_schedule=batch"), "ldpd_batched2_s2m")
+                                "train.update_schedule=batch", "env.speed_limit=20"),
+                          "ldpd_batched2_s2m")
 
 
 @pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="this machine has a GPU")

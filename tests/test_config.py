@@ -225,3 +225,37 @@ def test_teacher_dict_api_points_to_the_safety_config():
         Teacher({}, safety={"seeds": 1})
     with pytest.raises(ValueError, match="tie_ss"):
         Teacher({"enhancer": {"tie_ss": 1.0}}, safety={"teacher": False})
+
+
+def test_default_env_has_the_lineages_hv_speeds(hydra_conf):
+    """env.speed_limit=30 by default: the lanes' limit, which highway-env 1.12.1's IDM caps an
+    HV's 25-27 m/s target at (the lineage's did not). The env a run builds gets it, an old
+    command's env.overrides.speed_limit=30 agrees, and two different values are refused."""
+    import gymnasium as gym
+
+    from ldpd.envs import ConfigError
+
+    cfg = cfg_of()
+    assert cfg.env.speed_limit == 30.0 and C.env_overrides(cfg)["speed_limit"] == 30.0
+    env = gym.make("ldpd/merge-v0", config=C.env_overrides(cfg)).unwrapped
+    env.reset(seed=0)
+    assert {lane.speed_limit for lane in env.road.network.lanes_list()} == {30.0}
+    assert C.env_overrides(cfg_of("env.speed_limit=20"))["speed_limit"] == 20.0
+    check(cfg_of("+env.overrides.speed_limit=30"))
+    with pytest.raises(ExperimentConfigError,
+                       match=r"env.overrides.speed_limit=20 disagrees with env.speed_limit=30.0: "
+                             r"set env.speed_limit=20 instead"):
+        check(cfg_of("+env.overrides.speed_limit=20"))
+    with pytest.raises(ConfigError, match=r"speed_limit=-5.0: must be > 0"):
+        check(cfg_of("env.speed_limit=-5"))
+
+
+def test_the_speed_limit_a_run_ran_with():
+    """What ldpd.evaluate gives a checkpoint and ldpd.report a run directory: env.speed_limit,
+    or for a config from before that key, env.overrides.speed_limit or highway-env's 20."""
+    from ldpd.envs.config import run_speed_limit
+
+    assert run_speed_limit({"env": {"speed_limit": 30.0, "overrides": {}}}) == 30.0
+    assert run_speed_limit({"env": {"num_envs": 8, "overrides": {"speed_limit": 30}}}) == 30.0
+    assert run_speed_limit({"env": {"num_envs": 8}}) == 20.0
+    assert run_speed_limit({}) == 20.0

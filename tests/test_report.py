@@ -16,7 +16,7 @@ def _run(root, name, algo, seed, reward, success, scenario=1, density="easy", cu
     d = root / name
     d.mkdir(parents=True)
     cfg = {"algo": {"name": algo}, "scenario": scenario, "density": density, "seed": seed,
-           "env": {"num_envs": 8}, "train": {"update_schedule": "batch"},
+           "env": {"num_envs": 8, "speed_limit": 30.0}, "train": {"update_schedule": "batch"},
            "teaching": {"execute": "teacher"}, **cfg_extra}
     (d / "config.yaml").write_text(yaml.safe_dump(cfg))
     (d / "eval.json").write_text(json.dumps({
@@ -44,11 +44,16 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     _run(tmp_path / "runs", "ldpd_student", "ldpd", 0, 99.0, 1.0,
          teaching={"execute": "student"})
     _run(tmp_path / "runs", "zz_maa2c_0_again", "maa2c", 0, 1000.0, 0.0)  # a repeat of seed 0
-    # another env (the lineage's HV speeds) is another row, never pooled with the default's
-    _run(tmp_path / "runs", "maa2c_limit30", "maa2c", 0, 55.0, 1.0,
+    # another env (HVs held to 20 m/s: a config from before env.speed_limit, which had
+    # highway-env's lane limit) is another row, never pooled with the default's
+    _run(tmp_path / "runs", "maa2c_limit20", "maa2c", 0, 55.0, 1.0, env={"num_envs": 8})
+    # ... but such a config with env.overrides.speed_limit=30 ran in today's default env:
+    # the same method, so its seed 0 is a repeat
+    _run(tmp_path / "runs", "maa2c_lineage_0", "maa2c", 0, 77.0, 1.0,
          env={"num_envs": 8, "overrides": {"speed_limit": 30}})
     # one env: the paper's own schedule, whatever train.update_schedule says, a row of its own
-    _run(tmp_path / "runs", "maa2c_one_env", "maa2c", 0, 44.0, 1.0, env={"num_envs": 1},
+    _run(tmp_path / "runs", "maa2c_one_env", "maa2c", 0, 44.0, 1.0,
+         env={"num_envs": 1, "speed_limit": 30.0},
          train={"update_schedule": "episode", "episodes": 20000})
     # a shorter budget next to the paper's: its own row, not a repeat of seed 0
     _run(tmp_path / "runs", "maa2c_quarter", "maa2c", 0, 33.0, 1.0,
@@ -70,14 +75,15 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     text = path.read_text()
     # Table II, MAA2C scenario 1 easy: mean 20, t(2) interval 24.84, 3 seeds, the paper's 67.52
     assert "| easy | maa2c | 20.00 ± 24.84 (n=3) / 67.52 | missing / 53.03 |" in text
-    assert "zz_maa2c_0_again (repeats" in text and "1 repeats of a run (not counted)" in text
+    assert "zz_maa2c_0_again (repeats" in text and "maa2c_lineage_0 (repeats" in text
+    assert "2 repeats of a run (not counted)" in text
     assert "| easy | Ours (ldpd) | 70.00 ± 24.84 (n=3) / 80.44 |" in text
     assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in text  # a variant row
-    assert "maa2c[env.speed_limit=30] | 55.00 (n=1) / 67.52" in text
+    assert "maa2c[env.speed_limit=20.0] | 55.00 (n=1) / 67.52" in text
     assert "maa2c[env.num_envs=1] | 44.00 (n=1) / 67.52" in text
     assert "maa2c[train.episodes=5000] | 33.00 (n=1) / 67.52" in text
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
-    assert ("| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6,env.speed_limit=30]) | "
+    assert ("| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6]) | "
             "50% (n=1) / 98% |") in text
     assert "| 1 | Students (ldpd) | 100% ± 0 (n=3) / 100% |" in text
     assert "| 1 | Ours: LDPD students (ldpd[teaching.execute=student]) | 100% (n=1) / 100% |" in text

@@ -64,6 +64,11 @@ class EnvConfig:
     num_envs: int = 1
     parallel: bool = True
     workers: int = 1  # batched backend: processes stepping the num_envs episodes
+    # The lanes' speed limit (m/s). highway-env 1.12.1's IDM caps an HV's target speed at it;
+    # the lineage's vendored highway-env did not, so its HVs kept their initial 25-27 m/s. 30
+    # gives the lineage's HVs; 20 (highway-env's lane default, and ours before) holds them to
+    # 20 m/s, where no CAV behind one reaches the paper's 27-28 m/s (docs/env.md).
+    speed_limit: float = 30.0
     overrides: dict = field(default_factory=dict)  # any ldpd/merge-v0 config key
 
 
@@ -276,7 +281,13 @@ def _check_nested(node: Any, cls: type, path: str) -> None:
 
 def env_overrides(cfg: Any) -> dict:
     over = OmegaConf.to_container(cfg.env.overrides, resolve=True) if cfg.env.overrides else {}
-    return {"scenario": cfg.scenario, "density": cfg.density, **over}
+    limit = cfg.env.speed_limit
+    if "speed_limit" in over and over["speed_limit"] != limit:
+        # two places for one number: say which one counts rather than pick one silently
+        raise ExperimentConfigError(
+            f"env.overrides.speed_limit={over['speed_limit']} disagrees with "
+            f"env.speed_limit={limit}: set env.speed_limit={over['speed_limit']} instead")
+    return {"scenario": cfg.scenario, "density": cfg.density, "speed_limit": limit, **over}
 
 
 def compose_config(overrides: list[str]):

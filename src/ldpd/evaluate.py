@@ -27,7 +27,7 @@ from omegaconf import DictConfig, OmegaConf  # noqa: E402
 from ldpd.config import ExperimentConfigError, algo_config, check, conf_dir, register  # noqa: E402
 from ldpd.dilu import DiLuConfig, DiLuDriver  # noqa: E402
 from ldpd.schema import nested_config  # noqa: E402
-from ldpd.envs.config import ConfigError  # noqa: E402
+from ldpd.envs.config import ConfigError, run_speed_limit  # noqa: E402
 from ldpd.evaluation import run_episodes, student_act, summarise  # noqa: E402
 from ldpd.record import RunRecorder  # noqa: E402
 from ldpd.teacher.llm import LLMSetupError  # noqa: E402
@@ -133,6 +133,8 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             cfg.scenario = trained["scenario"]
         if not _overridden(("density",)):
             cfg.density = trained["density"]
+        if not _overridden(("env.speed_limit",)):  # the HVs it was trained among (the
+            cfg.env.speed_limit = run_speed_limit(trained)  # default changed: docs/env.md)
         cfg.algo = algo_config(trained["algo"])
         check(cfg)
         device = resolve_device(str(cfg.device))
@@ -143,6 +145,7 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         name = trained["algo"]["name"]
         extra = {"checkpoint": str(cfg.checkpoint), "trained_on": {
             "scenario": trained["scenario"], "density": trained["density"],
+            "speed_limit": run_speed_limit(trained),
             "episodes": int(state["episode"]), "seed": trained["seed"]}}
     else:
         if cfg.driver not in DRIVERS:

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ldpd.envs.config import run_speed_limit
+
 SCENARIOS = (1, 2)
 DENSITIES = ("easy", "medium", "hard")
 METHODS = ("maa2c", "mappo", "maacktr", "ldpd")
@@ -36,7 +38,8 @@ VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0,
                 "teaching.episodes": 2000, "teaching.labels": "sync",
                 "train.update_schedule": "batch", "env.num_envs": 8, "safety.students": False,
                 "teacher.model": "ldpd_expert/v1", "teacher.query": "every",
-                "teacher.expert.cruise_speed": 25.0, "teacher.expert.time_gap": 1.0}
+                "teacher.expert.cruise_speed": 25.0, "teacher.expert.time_gap": 1.0,
+                "env.speed_limit": 30.0}
 
 # ---------------------------------------------------------------------- the paper's numbers
 # Table I: success rate (%) by scenario, model, density
@@ -111,7 +114,10 @@ def _get(cfg: dict, path: str):
 # what a config written before a key existed ran with (train.update_schedule: one update
 # per batch, which differs from the default only with env.num_envs > 1)
 LEGACY = {"train.update_schedule": lambda cfg: "batch" if (_get(cfg, "env.num_envs") or 1) > 1
-          else "episode"}
+          else "episode",
+          # before env.speed_limit (fourth session) the lanes had highway-env's 20 m/s unless
+          # env.overrides.speed_limit said otherwise
+          "env.speed_limit": run_speed_limit}
 
 
 def variant_suffix(cfg: dict, name: str) -> str:
@@ -121,7 +127,9 @@ def variant_suffix(cfg: dict, name: str) -> str:
     extra = []
     driver = name.startswith("driver_")
     for key, default in VARIANT_KEYS.items():
-        if driver:  # a driver trains nothing: only the expert it runs can differ
+        if key == "env.speed_limit":  # the HVs' speed: every run's and every driver's env
+            applies = True
+        elif driver:  # a driver trains nothing: only the expert it runs can differ
             applies = key.startswith("teacher.expert.")
         else:  # the teacher's settings mean nothing without one
             applies = name == "ldpd" or not key.startswith(("teacher.", "teaching."))
@@ -134,9 +142,9 @@ def variant_suffix(cfg: dict, name: str) -> str:
             continue  # with one env both schedules are one update per episode
         if v is not None and v != default:
             extra.append(f"{key}={v}")
-    # any change to the env itself (e.g. env.overrides.speed_limit=30) is another experiment
+    # any other change to the env itself (e.g. env.overrides.duration=10) is another experiment
     overrides = _get(cfg, "env.overrides") or {}
-    extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides)]
+    extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides) if k != "speed_limit"]
     return f"[{','.join(extra)}]" if extra else ""
 
 

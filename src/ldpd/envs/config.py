@@ -47,6 +47,8 @@ LDPD_DEFAULTS: dict[str, Any] = {
     "ends": [220.0, 100.0, 100.0, 100.0],
     "lane_width": 4.0,
     "sine_amplitude": 3.25,
+    # highway-env's lane default; ldpd.run sets env.speed_limit (30: the lineage's HVs, whose
+    # IDM target speed was not capped by the lane, see ldpd.config.EnvConfig)
     "speed_limit": 20.0,
     # Spawn slots (longitudinal x, m). Scenario 2's second main lane uses the ramp slots.
     "spawn_main_x": [10.0, 50.0, 90.0, 130.0, 170.0, 210.0],
@@ -125,6 +127,16 @@ def _range(key: str, v: Any) -> None:
     )
     if not ok:
         raise ConfigError(f"{key}={v!r}: expected [min, max] integers with 0 <= min <= max")
+
+
+def run_speed_limit(run_cfg: dict) -> float:
+    """The lanes' limit a run's config (a plain dict: config.yaml, a checkpoint's) ran with:
+    its ``env.speed_limit``; a config from before that key had its
+    ``env.overrides.speed_limit`` or highway-env's lane default."""
+    env = run_cfg.get("env") or {}
+    if env.get("speed_limit") is not None:
+        return float(env["speed_limit"])
+    return float((env.get("overrides") or {}).get("speed_limit", LDPD_DEFAULTS["speed_limit"]))
 
 
 def validate_config(overrides: dict | None, base: dict | None = None) -> dict:

@@ -92,7 +92,7 @@ class EnhancerConfig:
     conflict_range: float = 120.0  # m, both vehicles within this of the conflict point
     ttcp_model: str = "accelerate"  # "accelerate" (CoDrivingLLM) | "constant" (d / v)
     ttcp_accel: float = 2.0  # m/s^2
-    ttcp_speed_limit: float | None = None  # m/s; None: the lane's speed limit (20 m/s)
+    ttcp_speed_limit: float | None = None  # m/s; None: the lane's speed limit (env.speed_limit)
     level_bounds: tuple[float, float, float] = (2.0, 5.0, 8.0)  # decel | no-accel | careful | safe
     tie_s: float = 1.0  # s, |dTTCP| below which the passing order is by kind / priority
     desired_speed: float = 25.0  # m/s, cruising speed the intention aims at

@@ -1,0 +1,5 @@
+- driver=dilu
+- scenario=1
+- density=hard
+- record.enabled=false
+- env.speed_limit=30

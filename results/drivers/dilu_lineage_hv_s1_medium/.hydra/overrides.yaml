@@ -1,0 +1,5 @@
+- driver=dilu
+- scenario=1
+- density=medium
+- record.enabled=false
+- env.speed_limit=30

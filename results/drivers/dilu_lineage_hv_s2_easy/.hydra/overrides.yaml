@@ -1,0 +1,5 @@
+- driver=dilu
+- scenario=2
+- density=easy
+- record.enabled=false
+- env.speed_limit=30

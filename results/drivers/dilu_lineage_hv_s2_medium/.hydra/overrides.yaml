@@ -1,0 +1,5 @@
+- driver=dilu
+- scenario=2
+- density=medium
+- record.enabled=false
+- env.speed_limit=30

@@ -97,6 +97,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "| 1 | easy | maa2c | -15.00 ± 12.42 (n=3) |" in text  # -20, -15, -10
     for png in ("fig4_reward.png", "fig4_success.png"):
         assert (out / png).stat().st_size > 10_000
+    assert not (out / "fig4_entropy.png").exists()  # no metrics.csv here has the column
 
 
 def test_report_cli_bad_path_is_one_line(tmp_path):

@@ -10,7 +10,9 @@ Reads every run directory under the given paths: training runs (``ldpd.run``: ``
   interval over seeds (Student's t, n - 1 degrees of freedom), n, and the paper's number;
 * ``table1.csv`` ... ``table5.csv``: the same cells, one row each;
 * ``fig4_reward.png`` / ``fig4_success.png``: Fig. 4's six panels, the evaluation reward (and
-  success rate) against the training episode, per method: mean and 95% band over seeds.
+  success rate) against the training episode, per method: mean and 95% band over seeds;
+  ``fig4_avg_speed.png`` / ``fig4_entropy.png``: the same for the evaluation speed and the
+  students' policy entropy (where metrics.csv has them).
 
 A method is the algorithm's name (``ldpd`` is the paper's "Ours") plus the settings that make it
 a variant (``VARIANT_KEYS``, e.g. ``ldpd[teaching.execute=student]``). A cell without runs says
@@ -385,7 +387,8 @@ def curves(runs, out: Path, key: str = "eval_reward", window: int = 10) -> Path 
     import matplotlib.pyplot as plt
     import matplotlib.ticker  # noqa: F401  (matplotlib.ticker below)
 
-    train = [r for r in runs if r["kind"] == "train" and r.get("curve")]
+    train = [r for r in runs if r["kind"] == "train" and r.get("curve")
+             and key in r["curve"][0]]
     if not train:
         return None
     methods = sorted({r["method"] for r in train})
@@ -492,7 +495,9 @@ def report(paths, out: Path) -> Path:
         lines, rows = fn(runs)
         write_csv(out / f"{name}.csv", rows)
         parts += [f"## {title}", "", *lines, ""]
-    for key in ("eval_reward", "success_rate"):
+    # Fig. 4's reward and success, then on the same panels two diagnostics: the evaluation
+    # speed and the students' policy entropy (a collapse at the end of teaching shows there)
+    for key in ("eval_reward", "success_rate", "avg_speed", "entropy"):
         p = curves(runs, out, key)
         if p is not None:
             parts += [f"![{key}]({p.name})", ""]

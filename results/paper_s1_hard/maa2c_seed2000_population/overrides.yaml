@@ -1,0 +1,7 @@
+- experiment=paper
+- algo=maa2c
+- scenario=1
+- density=hard
+- seed=2000
+- +env.overrides.speed_limit=30
+- train.progress=log

@@ -169,6 +169,7 @@ def test_bad_typed_override_names_key_and_choices(hydra_conf, override, words):
     ("safety.weights=[1,2]", "safety.weights"),
     ("teaching.update_epochs=0", "teaching.update_epochs=0: must be > 0"),
     ("teaching.lambda0=-1", "teaching.lambda0=-1.0: must be >= 0"),
+    ("teaching.extra_steps=rl", "teaching.extra_steps='rl': allowed values are full, kl"),
 ])
 def test_bad_value_fails_the_check(hydra_conf, override, match):
     with pytest.raises(ExperimentConfigError, match=match):

@@ -234,3 +234,30 @@ def test_explained_variance_uses_the_values_before_the_update(batch):
         v_after = algo.critic(ref.clone())["agents", "state_value"].squeeze(-1)[alive]
     after = 1 - np.var(y - v_after.double().numpy()) / np.var(y)
     assert after != pytest.approx(want, rel=1e-6)
+
+
+def test_extra_teaching_steps_distil_only_with_kl(batch):
+    """teaching.extra_steps=kl: after the algorithm's own step, the extra steps minimise only
+    lambda * KL. So the critic moves once (as in a plain one-step update from the same start),
+    the actor moves on towards the teacher (IDLE on every valid slot here), and the KL ends
+    lower than after the one step."""
+    td = batch.clone()
+    mask = td["agents", "action_mask"].reshape(-1, 5).numpy()
+    n = mask.shape[0]
+    td["agents", "teacher_probs"] = torch.from_numpy(teacher_probs(
+        np.ones(n, dtype=np.int64), mask, np.ones(n, dtype=bool), 0.01)).reshape(
+        *td["agents", "action_mask"].shape)
+    td["agents", "teacher_valid"] = td["agents", "alive"].clone()
+    one, distil = build("maa2c"), build("maa2c")
+    torch.manual_seed(5)
+    one.update(td.clone(), kl_weight=1.0, epochs=1, minibatches=1)
+    torch.manual_seed(5)
+    distil.update(td.clone(), kl_weight=1.0, epochs=4, minibatches=1, kl_only_after=1)
+    for a, b in zip(one.critic.parameters(), distil.critic.parameters()):
+        assert torch.allclose(a, b, atol=1e-6)
+    moved = [not torch.allclose(a, b) for a, b in zip(one.actor.parameters(),
+                                                      distil.actor.parameters())]
+    assert any(moved)
+    flat = td.reshape(-1)
+    with torch.no_grad():
+        assert float(kl_to_teacher(distil.actor, flat)) < float(kl_to_teacher(one.actor, flat))

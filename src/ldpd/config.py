@@ -34,7 +34,8 @@ from ldpd.schema import ExperimentConfigError, nested_config, plain  # noqa: F40
 from ldpd.students.config import (ALGORITHMS, AlgoConfig, KFACConfig, LDPDConfig,  # noqa: F401
                                   MAA2CConfig, MAACKTRConfig, MAPPOConfig, algo_config,
                                   algo_schema)
-from ldpd.teacher.config import (USE_TOOLS, CacheMode, Execute, FollowUp, LABELS,  # noqa: F401
+from ldpd.teacher.config import (EXTRA_STEPS, USE_TOOLS, CacheMode, Execute, FollowUp,  # noqa: F401
+                                 LABELS,
                                  SafetyConfig, TeacherConfig, TeacherKind, TeachingConfig,
                                  use_tools_value)
 from ldpd.dilu import DiLuConfig
@@ -212,6 +213,7 @@ def check(cfg: Any) -> None:
     _choice("teacher.cache_mode", t.cache_mode, list(CacheMode))
     _choice("teaching.execute", cfg.teaching.execute, list(Execute))
     _choice("teaching.labels", cfg.teaching.labels, LABELS)
+    _choice("teaching.extra_steps", cfg.teaching.extra_steps, EXTRA_STEPS)
     if cfg.teaching.labels == "async" and cfg.teaching.execute != Execute.student:
         raise ExperimentConfigError(
             f"teaching.labels=async with teaching.execute={cfg.teaching.execute}: the teacher's "

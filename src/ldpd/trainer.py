@@ -369,6 +369,8 @@ class Trainer:
             steps = {"epochs": max(int(cfg.algo.epochs), int(cfg.teaching.update_epochs)),
                      "minibatches": max(int(cfg.algo.minibatches),
                                         int(cfg.teaching.update_minibatches))}
+            if cfg.teaching.extra_steps == "kl":  # beyond the algorithm's own steps: KL only
+                steps["kl_only_after"] = int(cfg.algo.epochs) * int(cfg.algo.minibatches)
             advice = teacher_transform(self.env)
             if advice is not None:  # asynchronous labels: what has arrived by now
                 advice.fill(batch, float(cfg.teaching.label_wait_s))

@@ -111,7 +111,11 @@ class Algorithm:
 
     # -- shared -------------------------------------------------------------------------------
     def update(self, batch: TensorDictBase, kl_weight: float = 0.0, epochs: int | None = None,
-               minibatches: int | None = None) -> dict[str, float]:
+               minibatches: int | None = None, kl_only_after: int | None = None
+               ) -> dict[str, float]:
+        """``epochs`` x ``minibatches`` gradient steps on the batch (the algorithm's own by
+        default). With ``kl_only_after=n`` the steps after the first n minimise only
+        ``kl_weight * KL`` (teaching.extra_steps=kl: they distil, the RL objective keeps n)."""
         batch = prepare_batch(batch, self.cfg.reward_scale)
         with torch.no_grad():
             self.gae(batch)  # writes the critic's values at collection time, before any step
@@ -124,12 +128,20 @@ class Algorithm:
                     batch.set(LOSS_KEYS["advantage"], adv)
         flat = batch.reshape(-1)
         logs: dict[str, list[float]] = {}
+        step = 0
         for _ in range(epochs or self.cfg.epochs):
             perm = torch.randperm(flat.shape[0])
             for idx in perm.chunk(minibatches or self.cfg.minibatches):
                 mb = flat[idx]
                 for k, v in self.policy_diagnostics(mb).items():  # before this step
                     logs.setdefault(k, []).append(v)
+                distil = kl_only_after is not None and step >= kl_only_after and kl_weight > 0
+                step += 1
+                if distil:  # the actor's KL to the teacher, nothing else
+                    kl = kl_to_teacher(self.actor, mb)
+                    self.optimise(mb, kl_weight * kl)
+                    logs.setdefault("loss_kl_teacher", []).append(float(kl.detach()))
+                    continue
                 out = self.loss_module(mb)
                 loss = out["loss_objective"] + out["loss_critic"]
                 if "loss_entropy" in out.keys():

@@ -59,6 +59,7 @@ USE_TOOLS = ("auto", "true", "false")
 # collector does not wait; labels missing at the update are teacher_valid=False). A plain string:
 # "async" is a Python keyword, so it cannot name an Enum member for Hydra.
 LABELS = ("sync", "async")
+EXTRA_STEPS = ("full", "kl")
 
 
 #: teacher.enhancer.*: the Observation Enhancer's parameters (``ldpd.teacher.enhancer``)
@@ -119,6 +120,11 @@ class TeachingConfig:
     # 100-step batch is far too few to imitate the teacher before the first evaluations.
     update_epochs: int = 4
     update_minibatches: int = 4
+    # What the steps beyond the algorithm's own (1 x 1 for MAA2C) minimise: full, the whole loss
+    # J + lambda KL (as before); kl, only lambda KL, so the extra steps distil and the RL
+    # objective keeps the algorithm's own step count. Suspect behind the collapse at the end of
+    # teaching, where lambda is ~0 and 16 unclipped A2C steps per batch remain (results/README.md).
+    extra_steps: str = "full"  # EXTRA_STEPS
     # With execute=student the teacher's labels only enter the KL term, so a slow LLM need not
     # hold the collector: labels=async asks in a background thread, and the update waits at most
     # label_wait_s for the labels of its batch (the rest are teacher_valid=False, counted).

@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- seed=0
+- teaching.update_epochs=1
+- teaching.update_minibatches=1
+- train.progress=log

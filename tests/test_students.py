@@ -261,3 +261,21 @@ def test_extra_teaching_steps_distil_only_with_kl(batch):
     flat = td.reshape(-1)
     with torch.no_grad():
         assert float(kl_to_teacher(distil.actor, flat)) < float(kl_to_teacher(one.actor, flat))
+
+
+def test_extra_kl_steps_without_any_valid_label_change_nothing(batch):
+    """Every teacher answer fell back (or came too late): the KL-only steps have nothing to
+    distil and are skipped, so the update is the algorithm's own one step."""
+    td = batch.clone()
+    mask = td["agents", "action_mask"]
+    td["agents", "teacher_probs"] = mask.float() / mask.float().sum(-1, keepdim=True)
+    td["agents", "teacher_valid"] = torch.zeros_like(td["agents", "alive"])
+    one, distil = build("maa2c"), build("maa2c")
+    torch.manual_seed(5)
+    one.update(td.clone(), kl_weight=1.0, epochs=1, minibatches=1)
+    torch.manual_seed(5)
+    logs = distil.update(td.clone(), kl_weight=1.0, epochs=4, minibatches=1, kl_only_after=1)
+    for a, b in zip(list(one.actor.parameters()) + list(one.critic.parameters()),
+                    list(distil.actor.parameters()) + list(distil.critic.parameters())):
+        assert torch.allclose(a, b, atol=1e-6)
+    assert "loss_kl_teacher" not in logs

@@ -139,8 +139,9 @@ class Algorithm:
                 step += 1
                 if distil:  # the actor's KL to the teacher, nothing else
                     kl = kl_to_teacher(self.actor, mb)
-                    self.optimise(mb, kl_weight * kl)
-                    logs.setdefault("loss_kl_teacher", []).append(float(kl.detach()))
+                    if kl is not None:  # None: no valid label here (fallbacks, late labels)
+                        self.optimise(mb, kl_weight * kl)
+                        logs.setdefault("loss_kl_teacher", []).append(float(kl.detach()))
                     continue
                 out = self.loss_module(mb)
                 loss = out["loss_objective"] + out["loss_critic"]

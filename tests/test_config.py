@@ -31,7 +31,8 @@ def cfg_of(*overrides: str):
 # ------------------------------------------------------------------ algorithms
 # Today's defaults, written out: the same seed must keep giving the same results.
 SHARED = dict(gamma=0.99, gae_lambda=0.95, entropy_coeff=0.01, critic_coeff=1.0,
-              max_grad_norm=5.0, hidden=[128, 128], reward_scale=0.05, minibatches=1)
+              max_grad_norm=5.0, hidden=[128, 128], reward_scale=0.05, minibatches=1,
+              reward_type="local", action_masking=True)
 RMSPROP = dict(lr=5e-4, critic_lr=5e-4, rms_eps=1e-5, rms_alpha=0.99)
 EXPECTED = {
     "maa2c": dict(SHARED, **RMSPROP, epochs=1, normalize_advantage=False),
@@ -170,6 +171,7 @@ def test_bad_typed_override_names_key_and_choices(hydra_conf, override, words):
     ("teaching.update_epochs=0", "teaching.update_epochs=0: must be > 0"),
     ("teaching.lambda0=-1", "teaching.lambda0=-1.0: must be >= 0"),
     ("teaching.extra_steps=rl", "teaching.extra_steps='rl': allowed values are full, kl"),
+    ("algo.reward_type=regional", "algo.reward_type=.regional.: allowed values are local, global"),
 ])
 def test_bad_value_fails_the_check(hydra_conf, override, match):
     with pytest.raises(ExperimentConfigError, match=match):

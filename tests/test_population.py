@@ -80,9 +80,9 @@ def test_plain_actors_of_a_population_act_in_one_stacked_forward():
     from ldpd.vocab import ACTION, ACTION_LOG_PROB, ACTION_MASK, LOGITS, OBSERVATION
 
     class Run:  # what PopulationPolicy reads of a trainer
-        def __init__(self, seed):
+        def __init__(self, seed, masked=True):
             torch.manual_seed(seed)
-            self.actor, self.rng = make_actor((5, 7), 5, [64, 64]), RNGStreams()
+            self.actor, self.rng = make_actor((5, 7), 5, [64, 64], masked), RNGStreams()
             self.device = torch.device("cpu")
 
         def _policy(self):
@@ -91,9 +91,10 @@ def test_plain_actors_of_a_population_act_in_one_stacked_forward():
         def streams(self):
             return self.rng.active()
 
-    runs = [Run(s) for s in (0, 1, 2)]
+    # run 2 with algo.action_masking=false (the lineage's): its actor ignores the mask
+    runs = [Run(0), Run(1), Run(2, masked=False)]
     policy = PopulationPolicy(runs, 2)  # 3 runs x 2 envs, 4 agent slots
-    assert policy.stacked is not None
+    assert policy.stacked is not None and policy.masked == [True, True, False]
     torch.manual_seed(9)
     mask = torch.rand(6, 4, 5) > 0.4
     mask[..., 1] = True  # IDLE is always allowed
@@ -110,7 +111,9 @@ def test_plain_actors_of_a_population_act_in_one_stacked_forward():
     states = [r.rng.state for r in runs]
     fast, slow = act(policy.stacked), act(None)
     assert all(torch.equal(a, b) for a, b in zip(fast, slow))
-    assert mask.gather(-1, fast[1].unsqueeze(-1)).all()  # only allowed actions are drawn
+    allowed = mask.gather(-1, fast[1].unsqueeze(-1)).squeeze(-1)
+    assert allowed[:4].all()  # the masked runs draw only allowed actions
+    assert not allowed[4:].all()  # the unmasked one draws some the env would ignore
 
     nets = [r.actor.module[0].module for r in runs]
     stacked = StackedActors(nets)

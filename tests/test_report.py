@@ -11,16 +11,16 @@ import yaml
 from ldpd.report import mean_ci, report
 
 
-def _run(root, name, algo, seed, reward, success, scenario=1, density="easy", curve=None,
+def _run(root, name, method, seed, reward, success, scenario=1, density="easy", curve=None,
          **cfg_extra):
     d = root / name
     d.mkdir(parents=True)
-    cfg = {"algo": {"name": algo}, "scenario": scenario, "density": density, "seed": seed,
+    cfg = {"algo": {"name": method}, "scenario": scenario, "density": density, "seed": seed,
            "env": {"num_envs": 8, "speed_limit": 30.0}, "train": {"update_schedule": "batch"},
            "teaching": {"execute": "teacher"}, **cfg_extra}
     (d / "config.yaml").write_text(yaml.safe_dump(cfg))
     (d / "eval.json").write_text(json.dumps({
-        "algo": algo, "scenario": scenario, "density": density, "seed": seed, "episodes": 30,
+        "algo": method, "scenario": scenario, "density": density, "seed": seed, "episodes": 30,
         "reward": reward, "collision_rate": 1 - success, "success_rate": success,
         "avg_speed": 20.0, "avg_pet": 5.0}))
     with (d / "metrics.csv").open("w") as f:
@@ -58,6 +58,9 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     # a shorter budget next to the paper's: its own row, not a repeat of seed 0
     _run(tmp_path / "runs", "maa2c_quarter", "maa2c", 0, 33.0, 1.0,
          train={"update_schedule": "batch", "episodes": 5000})
+    # the lineage's reward and masking switches: a row of their own
+    _run(tmp_path / "runs", "maa2c_global", "maa2c", 0, 66.0, 1.0,
+         algo={"name": "maa2c", "reward_type": "global", "action_masking": False})
     ev = tmp_path / "runs" / "expert_s1_easy"
     ev.mkdir()
     (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
@@ -82,6 +85,8 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "maa2c[env.speed_limit=20.0] | 55.00 (n=1) / 67.52" in text
     assert "maa2c[env.num_envs=1] | 44.00 (n=1) / 67.52" in text
     assert "maa2c[train.episodes=5000] | 33.00 (n=1) / 67.52" in text
+    assert ("maa2c[algo.reward_type=global,algo.action_masking=False] | 66.00 (n=1) / 67.52"
+            in text)
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
     assert ("| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6]) | "
             "50% (n=1) / 98% |") in text

@@ -80,6 +80,55 @@ def test_per_agent_terminal_when_a_cav_dies(batch):
     assert torch.allclose(td["next", "agents", "reward"], raw * 0.05)
 
 
+def test_global_reward_is_the_mean_over_acting_cavs():
+    # one step, three slots: CAV 0 earns 0.8, CAV 1 crashes (-200 + 0.5), slot 2 is dead
+    from tensordict import TensorDict
+    reward = torch.tensor([[[0.8], [-199.5], [0.0]]])
+    alive = torch.tensor([[True, True, False]])
+    td = TensorDict({("agents", "alive"): alive,
+                     ("next", "agents", "alive"): torch.tensor([[True, False, False]]),
+                     ("next", "agents", "reward"): reward,
+                     ("next", "done"): torch.tensor([[False]]),
+                     ("next", "terminated"): torch.tensor([[False]])}, [1])
+    out = prepare_batch(td.clone(), 0.05, "global")["next", "agents", "reward"]
+    team = (0.8 - 199.5) / 2  # the env's team reward: the mean over the two CAVs that acted
+    assert out.squeeze(-1)[0].tolist() == pytest.approx([team * 0.05, team * 0.05, 0.0])
+    local = prepare_batch(td.clone(), 0.05, "local")["next", "agents", "reward"]
+    assert local.squeeze(-1)[0].tolist() == pytest.approx([0.04, -9.975, 0.0])
+    with pytest.raises(ValueError, match="algo.reward_type='regional'.*local, global"):
+        prepare_batch(td.clone(), 0.05, "regional")
+
+
+def test_global_reward_on_an_episode_equals_the_envs_team_reward(batch):
+    td = prepare_batch(batch.clone(), 1.0, "global")
+    r = td["next", "agents", "reward"].squeeze(-1)
+    acting = batch["agents", "alive"]
+    raw = batch["next", "agents", "reward"].squeeze(-1)
+    for t in range(r.shape[0]):
+        if acting[t].any():
+            team = float(raw[t][acting[t]].mean())
+            assert r[t][acting[t]].tolist() == pytest.approx([team] * int(acting[t].sum()),
+                                                             abs=1e-5)
+        assert (r[t][~acting[t]] == 0).all()
+
+
+def test_unmasked_actor_puts_probability_on_unavailable_actions():
+    from tensordict import TensorDict
+    obs = torch.randn(1, 2, 5, 7)
+    mask = torch.tensor([[[True, True, False, True, True], [True] * 5]])
+    probs = {}
+    for masked in (True, False):
+        torch.manual_seed(0)
+        actor = make_actor((5, 7), 5, [32, 32], masked=masked)
+        td = TensorDict({("agents", "observation"): obs, ("agents", "action_mask"): mask}, [1])
+        probs[masked] = actor.get_dist(td).probs
+    assert probs[True][0, 0, 2] == 0  # the lane change that does not exist (masked)
+    assert probs[False][0, 0, 2] > 0  # lineage's action_masking=False: still on offer
+    assert torch.allclose(probs[False].sum(-1), torch.ones(1, 2))
+    # with every action available the two are the same distribution
+    assert torch.allclose(probs[True][0, 1], probs[False][0, 1])
+
+
 @pytest.mark.parametrize("name", ["maa2c", "mappo", "maacktr"])
 def test_update_changes_policy_and_reports_diagnostics(name, batch):
     algo = build(name)

@@ -32,8 +32,8 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 from ldpd.envs.config import validate_config
 from ldpd.schema import ExperimentConfigError, nested_config, plain  # noqa: F401  (re-exported)
 from ldpd.students.config import (ALGORITHMS, AlgoConfig, KFACConfig, LDPDConfig,  # noqa: F401
-                                  MAA2CConfig, MAACKTRConfig, MAPPOConfig, algo_config,
-                                  algo_schema)
+                                  MAA2CConfig, MAACKTRConfig, MAPPOConfig, REWARD_TYPES,
+                                  algo_config, algo_schema)
 from ldpd.teacher.config import (EXTRA_STEPS, USE_TOOLS, CacheMode, Execute, FollowUp,  # noqa: F401
                                  LABELS,
                                  SafetyConfig, TeacherConfig, TeacherKind, TeachingConfig,
@@ -208,6 +208,7 @@ def check(cfg: Any) -> None:
         raise ExperimentConfigError(f"algo.gae_lambda={a.gae_lambda!r}: must be in [0, 1]")
     if not list(a.hidden) or any(int(h) <= 0 for h in a.hidden):
         raise ExperimentConfigError(f"algo.hidden={list(a.hidden)!r}: positive layer sizes")
+    _choice("algo.reward_type", a.reward_type, REWARD_TYPES)
     t = cfg.teacher
     _choice("teacher.kind", t.kind, list(TeacherKind))
     _choice("teacher.cache_mode", t.cache_mode, list(CacheMode))

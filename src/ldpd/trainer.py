@@ -37,7 +37,8 @@ from ldpd.loggers import CSVLogger, Loggers, WandbLogger
 from ldpd.record import RunRecorder
 from ldpd.students.algorithms import make_algorithm
 from ldpd.students.distill import kl_weight
-from ldpd.students.networks import StackedActors, make_actor, make_critic
+from ldpd.students.networks import (StackedActors, make_actor, make_critic, masks_actions,
+                                    policy_mask)
 from ldpd.teacher.teacher import make_safety_checker
 from ldpd.teacher.transform import make_teacher
 from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ACTION_MASK, ALIVE, DONE, EPISODE, LOGITS,
@@ -100,7 +101,7 @@ def build_students(cfg, env, device: torch.device | str = "cpu"):
     n_actions = int(env.observation_spec[ACTION_MASK].shape[-1])
     state_shape = tuple(env.observation_spec[STATE].shape[-2:])
     hidden = [int(h) for h in cfg.algo.hidden]
-    actor = make_actor(obs_shape, n_actions, hidden).to(device)
+    actor = make_actor(obs_shape, n_actions, hidden, bool(cfg.algo.action_masking)).to(device)
     critic = make_critic(state_shape, obs_shape, hidden).to(device)
     return make_algorithm(cfg.algo, actor, critic)
 
@@ -548,6 +549,7 @@ class PopulationPolicy(TensorDictModuleBase):
         self.size = int(size)
         self.in_keys = list(self.policies[0].in_keys)
         self.out_keys = list(self.policies[0].out_keys)
+        self.masked = [masks_actions(p) for p in self.policies]  # algo.action_masking per run
         # Plain actors of one architecture (no shield, no teacher acting): one stacked forward
         # and one distribution for all runs, and only the draws per run, in its own stream.
         # CPU only: there baddbmm's slices are nn.Linear's products bit for bit; on a GPU the
@@ -573,7 +575,8 @@ class PopulationPolicy(TensorDictModuleBase):
                     # the actor's own computation without its tensordict plumbing (~1 ms a
                     # call): the same logits, the same draw from the same stream, bit for bit
                     logits = policy.module[0].module(obs[sl])
-                    dist = MaskedCategorical(logits=logits, mask=mask[sl])
+                    dist = MaskedCategorical(logits=logits,
+                                             mask=policy_mask(mask[sl], self.masked[k]))
                     action = dist.sample()
                     out = {LOGITS: logits, ACTION: action, ACTION_LOG_PROB: dist.log_prob(action)}
                 else:
@@ -591,7 +594,12 @@ class PopulationPolicy(TensorDictModuleBase):
         ``Categorical.sample`` is one ``multinomial`` over the rows of the probabilities,
         made here on each run's rows in that run's torch stream."""
         logits = self.stacked.logits(td.get(OBSERVATION))
-        dist = MaskedCategorical(logits=logits, mask=td.get(ACTION_MASK))
+        mask = td.get(ACTION_MASK)
+        if not all(self.masked):
+            n = self.size
+            mask = torch.cat([policy_mask(mask[k * n:(k + 1) * n], m)
+                              for k, m in enumerate(self.masked)], 0)
+        dist = MaskedCategorical(logits=logits, mask=mask)
         probs = dist.probs
         rows = probs.reshape(len(self.trainers), -1, probs.shape[-1])
         draws = []

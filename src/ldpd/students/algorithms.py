@@ -44,16 +44,27 @@ LOSS_KEYS = dict(
 ALIVE = ("agents", "alive")
 
 
-def prepare_batch(batch: TensorDictBase, reward_scale: float) -> TensorDictBase:
+def prepare_batch(batch: TensorDictBase, reward_scale: float,
+                  reward_type: str = "local") -> TensorDictBase:
     """Per-agent done flags (a CAV that crashed or left is terminal for its slot while the
-    episode goes on) and the scaled reward the losses train on. Only the training batch gets
-    them: the env itself keeps done at the root."""
+    episode goes on) and the scaled reward the losses train on: each CAV's own (``local``) or
+    the team's (``global``: the mean over the CAVs acting at that step, given to each of them,
+    the env's own team reward). Only the training batch gets them: the env itself keeps done at
+    the root."""
     nxt = batch.get("next")
     alive_next = nxt.get(ALIVE).unsqueeze(-1)
     for key in ("done", "terminated"):
         root = nxt.get(key).unsqueeze(-2).expand(alive_next.shape)
         nxt.set(("agents", key), root | ~alive_next)
-    nxt.set(("agents", "reward"), nxt.get(("agents", "reward")) * reward_scale)
+    reward = nxt.get(("agents", "reward"))
+    if reward_type == "global":
+        acting = batch.get(ALIVE).unsqueeze(-1)  # the slots that acted (the others have 0)
+        count = acting.sum(-2, keepdim=True).clamp_min(1)
+        team = torch.where(acting, reward, 0.0).sum(-2, keepdim=True) / count
+        reward = torch.where(acting, team.expand_as(reward), 0.0)
+    elif reward_type != "local":
+        raise ValueError(f"algo.reward_type={reward_type!r}: allowed values are local, global")
+    nxt.set(("agents", "reward"), reward * reward_scale)
     return batch
 
 
@@ -116,7 +127,7 @@ class Algorithm:
         """``epochs`` x ``minibatches`` gradient steps on the batch (the algorithm's own by
         default). With ``kl_only_after=n`` the steps after the first n minimise only
         ``kl_weight * KL`` (teaching.extra_steps=kl: they distil, the RL objective keeps n)."""
-        batch = prepare_batch(batch, self.cfg.reward_scale)
+        batch = prepare_batch(batch, self.cfg.reward_scale, str(self.cfg.reward_type))
         with torch.no_grad():
             self.gae(batch)  # writes the critic's values at collection time, before any step
             if self.cfg.normalize_advantage:  # over alive slots only: padding must not shift it

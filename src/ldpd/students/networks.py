@@ -55,14 +55,36 @@ class CentralCritic(nn.Module):
         return self.net(torch.cat([s, obs.flatten(-2)], dim=-1))
 
 
-def make_actor(obs_shape, n_actions: int, hidden: list[int]) -> ProbabilisticActor:
+class UnmaskedCategorical(MaskedCategorical):
+    """``algo.action_masking=false`` (the lineage's ``action_masking = False``): every action
+    is on offer, an unavailable one is a no-op in the env. A MaskedCategorical with an all-True
+    mask, so that the masked and unmasked policies sample and score the same way."""
+
+    def __init__(self, logits: torch.Tensor):
+        super().__init__(logits=logits, mask=torch.ones_like(logits, dtype=torch.bool))
+
+
+def policy_mask(mask: torch.Tensor, masked: bool) -> torch.Tensor:
+    """The mask a student's distribution uses: the env's, or all True without masking."""
+    return mask if masked else torch.ones_like(mask)
+
+
+def masks_actions(actor) -> bool:
+    """Whether a student actor (``make_actor``) samples from the env's action mask."""
+    last = actor.module[-1] if isinstance(actor, ProbabilisticActor) else actor
+    return getattr(last, "distribution_class", MaskedCategorical) is not UnmaskedCategorical
+
+
+def make_actor(obs_shape, n_actions: int, hidden: list[int],
+               masked: bool = True) -> ProbabilisticActor:
     net = TensorDictModule(ActorNet(obs_shape, n_actions, hidden), in_keys=[ACTOR_KEYS["obs"]],
                            out_keys=[ACTOR_KEYS["logits"]])
     return ProbabilisticActor(
         module=net,
-        in_keys={"logits": ACTOR_KEYS["logits"], "mask": ACTOR_KEYS["mask"]},
+        in_keys=({"logits": ACTOR_KEYS["logits"], "mask": ACTOR_KEYS["mask"]} if masked
+                 else {"logits": ACTOR_KEYS["logits"]}),
         out_keys=[ACTOR_KEYS["action"]],
-        distribution_class=MaskedCategorical,
+        distribution_class=MaskedCategorical if masked else UnmaskedCategorical,
         return_log_prob=True,
         log_prob_key=ACTOR_KEYS["log_prob"],
     )

@@ -171,7 +171,7 @@ def test_bad_typed_override_names_key_and_choices(hydra_conf, override, words):
     ("teaching.update_epochs=0", "teaching.update_epochs=0: must be > 0"),
     ("teaching.lambda0=-1", "teaching.lambda0=-1.0: must be >= 0"),
     ("teaching.extra_steps=rl", "teaching.extra_steps='rl': allowed values are full, kl"),
-    ("algo.reward_type=regional", "algo.reward_type=.regional.: allowed values are local, global"),
+    ("algo.reward_type=team", "algo.reward_type=.team.: allowed values are local, global, regional"),
 ])
 def test_bad_value_fails_the_check(hydra_conf, override, match):
     with pytest.raises(ExperimentConfigError, match=match):

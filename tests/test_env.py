@@ -334,3 +334,67 @@ def test_render_rgb_array_headless(monkeypatch):
     frame = env.render()
     assert frame.ndim == 3 and frame.shape[2] == 3 and frame.shape[1] == 1200
     assert frame.std() > 0  # not a blank image
+
+
+# ---------------------------------------------------------------- regional reward (MARL_CAVs)
+def test_regional_reward_neighbours_on_a_constructed_state():
+    """MARL_CAVs' regionalR: the mean over a CAV and the CAVs just ahead of / behind it on its
+    lane and its side lane (the ramp rules where a lane has no side lane); HVs and the merge
+    lane's obstacle are neighbours that do not count. Both backends, the same numbers."""
+    import torch
+    from scenes import make_env as scene_env, place
+
+    from ldpd.sim import SimState
+    from ldpd.sim.batched import BatchedMergeEnv
+
+    env = scene_env(scenario=1, n_cav=5, n_hv=1, regional_reward=True)
+    for row, lane, x in ((0, "b-c-0", 350.0), (1, "b-c-1", 340.0), (2, "b-c-0", 380.0),
+                         (3, "a-b-0", 200.0), (4, "k-b-0", 260.0), (5, "b-c-0", 330.0)):
+        place(env, row, lane, x, 20.0)
+    local = np.array([1.0, 2.0, 4.0, 8.0, 16.0])
+    acting = np.ones(5, dtype=bool)
+    # CAV 0: ahead CAV 2, behind the HV (not counted), the merge lane behind: CAV 1
+    # CAV 1: the obstacle ahead on its lane; on the main lane CAV 0 ahead, the HV behind
+    # CAV 2: CAV 0 behind; CAV 1 behind on the merge lane
+    # CAV 3: on a-b-0 before the ramp's straight part ends (x 200 < 220): no side lane
+    # CAV 4: on the ramp's converging lane it looks at a-b-0: CAV 3 behind
+    expected = [7 / 3, 1.5, 7 / 3, 8.0, 12.0]
+    assert env._regional_rewards(local, acting).tolist() == pytest.approx(expected)
+    sized = {"scenario": 1, "cav_range": [5, 5], "hv_range": [1, 1], "regional_reward": True}
+    be = BatchedMergeEnv(sized, num_envs=1, seed=0, pet=False)
+    be.load_state(0, SimState.from_env(env), n_cav=5)
+    got = be.regional(local[None], acting[None])
+    assert got[0].tolist() == pytest.approx(expected)
+    bt = BatchedMergeEnv(sized, num_envs=1, seed=0, pet=False,
+                         array_backend="torch")
+    bt.load_state(0, SimState.from_env(env), n_cav=5)
+    got = bt.regional(torch.as_tensor(local[None]), torch.as_tensor(acting[None]))
+    assert got[0].tolist() == pytest.approx(expected)
+    # a CAV that is not acting (crashed or left before this step) is nobody's neighbour
+    acting[2] = False
+    assert env._regional_rewards(local * acting, acting).tolist() == pytest.approx(
+        [1.5, 1.5, 0.0, 8.0, 12.0])
+
+
+@pytest.mark.parametrize("scenario, density", [(1, "hard"), (2, "hard")])
+def test_regional_reward_same_on_both_backends_over_episodes(scenario, density):
+    from ldpd.fidelity import _valid
+    from ldpd.sim import SimState
+    from ldpd.sim.batched import BatchedMergeEnv
+
+    cfg = {"scenario": scenario, "density": density, "regional_reward": True}
+    env = MergeEnv(cfg)
+    be = BatchedMergeEnv(cfg, num_envs=1, seed=0, pet=False)
+    rng = np.random.default_rng(1)
+    env.reset(seed=0)
+    equal = differs = 0
+    for step in range(60):
+        a = _valid(rng, env.action_masks())
+        be.load_state(0, SimState.from_env(env), n_cav=env.n_cav)
+        res = be.step_arrays(a[None])
+        _, _, term, trunc, info = env.step(a)
+        equal += np.allclose(res["regional_rewards"][0], info["regional_rewards"], atol=1e-4)
+        differs += not np.allclose(info["regional_rewards"], info["agent_rewards"])
+        if term or trunc:
+            env.reset(seed=step + 1)
+    assert equal == 60 and differs > 30  # the same, and not the local reward under another name

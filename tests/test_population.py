@@ -51,14 +51,18 @@ def test_a_population_of_every_algorithm_equals_the_runs_alone(tmp_path):
     MAA2C, MAPPO and MAACKTR (plain actors: one stacked forward for the three), and LDPD on
     two seeds (the teacher acting: each run's own policy; the teacher's schedule and its
     Safety Checker's noise per run)."""
-    populations = [[("maa2c", 0), ("mappo", 2000), ("maacktr", 0)], [("ldpd", 0), ("ldpd", 2021)]]
+    # MAPPO on the team reward and MAACKTR on the regional one (which the shared env then
+    # gives every run) next to MAA2C on its own reward, each as it trains alone
+    populations = [[("maa2c", 0, []), ("mappo", 2000, ["algo.reward_type=global"]),
+                    ("maacktr", 0, ["algo.reward_type=regional"])],
+                   [("ldpd", 0, []), ("ldpd", 2021, [])]]
     for runs in populations:
-        cfgs = [compose_config(BASE + [f"algo={a}", f"seed={s}"]) for a, s in runs]
-        dirs = [tmp_path / f"pop_{a}_{s}" for a, s in runs]
+        cfgs = [compose_config(BASE + [f"algo={a}", f"seed={s}"] + x) for a, s, x in runs]
+        dirs = [tmp_path / f"pop_{a}_{s}" for a, s, _ in runs]
         results = train_population(cfgs, dirs)
-        for (a, s), d, r in zip(runs, dirs, results):
+        for (a, s, x), d, r in zip(runs, dirs, results):
             alone = tmp_path / f"alone_{a}_{s}"
-            got = Trainer(compose_config(BASE + [f"algo={a}", f"seed={s}"]), alone).train()
+            got = Trainer(compose_config(BASE + [f"algo={a}", f"seed={s}"] + x), alone).train()
             assert json.dumps(got, sort_keys=True) == json.dumps(r, sort_keys=True)  # NaN PET
             _same_run(d, alone)
     ldpd0, ldpd2021 = tmp_path / "pop_ldpd_0", tmp_path / "pop_ldpd_2021"

@@ -95,8 +95,14 @@ def test_global_reward_is_the_mean_over_acting_cavs():
     assert out.squeeze(-1)[0].tolist() == pytest.approx([team * 0.05, team * 0.05, 0.0])
     local = prepare_batch(td.clone(), 0.05, "local")["next", "agents", "reward"]
     assert local.squeeze(-1)[0].tolist() == pytest.approx([0.04, -9.975, 0.0])
-    with pytest.raises(ValueError, match="algo.reward_type='regional'.*local, global"):
+    with pytest.raises(ValueError, match="algo.reward_type='team'.*local, global, regional"):
+        prepare_batch(td.clone(), 0.05, "team")
+    # regional: the env's own figure (ldpd.envs.reward.regional_rewards), scaled
+    with pytest.raises(ValueError, match="regional_reward"):  # an env built without it
         prepare_batch(td.clone(), 0.05, "regional")
+    td["next", "agents", "regional_reward"] = torch.tensor([[[-99.35], [-99.35], [0.0]]])
+    out = prepare_batch(td.clone(), 0.05, "regional")["next", "agents", "reward"]
+    assert out.squeeze(-1)[0].tolist() == pytest.approx([-4.9675, -4.9675, 0.0])
 
 
 def test_global_reward_on_an_episode_equals_the_envs_team_reward(batch):

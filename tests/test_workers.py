@@ -43,16 +43,19 @@ def _same(a, b) -> bool:
     return set(a.keys(True, True)) == set(b.keys(True, True))
 
 
-@pytest.mark.parametrize("workers", [2, 3])
-def test_workers_give_the_rollouts_of_one_process(workers):
+@pytest.mark.parametrize("workers, regional", [(2, False), (3, True)])
+def test_workers_give_the_rollouts_of_one_process(workers, regional):
     """7 envs (3 workers: an uneven 3/2/2 split), 40 steps with resets: every key of every
-    tensordict equal to the single-process env's, episode seeds and per-env scenes too."""
-    one = BatchedMergeEnv(CFG, num_envs=7, seed=11)
-    many = WorkerBatchedEnv(CFG, num_envs=7, workers=workers, seed=11)
+    tensordict equal to the single-process env's (with the regional reward too), episode
+    seeds and per-env scenes too."""
+    cfg = {**CFG, "regional_reward": regional}
+    one = BatchedMergeEnv(cfg, num_envs=7, seed=11)
+    many = WorkerBatchedEnv(cfg, num_envs=7, workers=workers, seed=11)
     try:
         ra, rb = _rollout(one, 40), _rollout(many, 40)
         assert len(ra) == len(rb) == 81
         assert all(_same(a, b) for a, b in zip(ra, rb))
+        assert (("agents", "regional_reward") in ra[1].keys(True)) == regional
         finished = int(sum(t["done"].sum() for t in ra[1::2]))
         assert finished > 0  # resets happened inside the comparison
         assert (many.last_seed == one.last_seed).all() and (many.counter == one.counter).all()
@@ -61,6 +64,8 @@ def test_workers_give_the_rollouts_of_one_process(workers):
             s1, s2 = one.scene(b), many.scene(b)
             assert np.array_equal(s1.x, s2.x) and np.array_equal(s1.vid, s2.vid)
             assert one.episode_pets(b) == many.episode_pets(b)
+        if regional:  # the second reward is in the specs (checked last: it steps the env)
+            check_env_specs(many)
     finally:
         many.close()
 

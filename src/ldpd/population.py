@@ -145,7 +145,8 @@ def train_population(cfgs, run_dirs) -> list[dict]:
     env = build_env(lead, len(cfgs) * n, int(lead.seed),
                     teachers if any(t is not None for t in teachers) else None,
                     record=record, device=resolve_device(str(lead.device)),
-                    group_seeds=[int(c.seed) for c in cfgs])
+                    group_seeds=[int(c.seed) for c in cfgs],
+                    regional=any(c.algo.reward_type == "regional" for c in cfgs))
     log.info("population of %d run%s: %s, one env of %d x %d envs", len(cfgs),
              "" if len(cfgs) == 1 else "s", ", ".join(d.name for d in run_dirs), len(cfgs), n)
     try:

@@ -80,8 +80,9 @@ def resolve_device(name: str) -> torch.device:
 
 def build_env(cfg, num_envs: int, seed: int, teacher=None, record: dict | None = None,
               backend: str | None = None, device: torch.device | str = "cpu",
-              group_seeds: list[int] | None = None):
-    """The run's env from its config (``ldpd.environment.make_env`` does the building)."""
+              group_seeds: list[int] | None = None, regional: bool = False):
+    """The run's env from its config (``ldpd.environment.make_env`` does the building); with
+    ``regional`` it also gives each CAV its regional reward (for ``algo.reward_type=regional``)."""
     backend = backend or cfg.env.backend
     # The teacher and the shield read every env's full scene: keep highway envs in this process.
     parallel = bool(cfg.env.parallel) and teacher is None and not cfg.safety.students
@@ -93,7 +94,8 @@ def build_env(cfg, num_envs: int, seed: int, teacher=None, record: dict | None =
                     record=record, workers=workers, teacher=teacher,
                     labels=str(cfg.teaching.labels) if teacher is not None else "sync",
                     group_seeds=group_seeds,
-                    device=str(device) if backend == "batched" else "cpu", **env_overrides(cfg))
+                    device=str(device) if backend == "batched" else "cpu",
+                    **env_overrides(cfg), **({"regional_reward": True} if regional else {}))
 
 
 def build_students(cfg, env, device: torch.device | str = "cpu"):
@@ -198,6 +200,7 @@ class Trainer:
             quiet_libraries()
             teacher = run_teacher(cfg)
             self.env = build_env(cfg, int(cfg.env.num_envs), int(cfg.seed), teacher,
+                                 regional=cfg.algo.reward_type == "regional",
                                  record=record_settings(cfg, self.run_dir), device=self.device)
             self.group = None
             self.rng = None  # alone, the run owns the process's generators

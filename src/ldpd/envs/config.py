@@ -74,6 +74,9 @@ LDPD_DEFAULTS: dict[str, Any] = {
     "speed_reward_range": [10.0, 30.0],
     "headway_time": 1.2,
     "headway_default": 60.0,
+    # Also give each CAV MARL_CAVs' regional reward (ldpd.envs.reward.regional_rewards):
+    # info["regional_rewards"], ("agents", "regional_reward"); algo.reward_type=regional sets it.
+    "regional_reward": False,
     # Observation (paper eq. 1): ego row absolute, neighbours relative, sorted by distance.
     "obs_vehicles": 5,
     "perception_distance": 180.0,

@@ -25,7 +25,7 @@ from ldpd.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, N_ACTIONS, SLOWER
 
 from . import config as C
 from .metrics import EpisodeStats
-from .reward import agent_rewards, reward_terms
+from .reward import agent_rewards, lanes_looked_at, regional_rewards, reward_terms
 from .road import build_road, road_spec
 from .scene import CAV, HV, Scene
 from .spawn import draw_episode
@@ -170,6 +170,8 @@ class MergeEnv(AbstractEnv):
         self.decision_step += 1
 
         rewards = self._agent_rewards(acting)
+        regional = self._regional_rewards(rewards, acting) if self.cfg["regional_reward"] \
+            else None
         crashed = np.zeros(self.n_slots, dtype=bool)
         crashed[: self.n_cav] = [v.crashed for v in self.cavs]
         if self.cfg["remove_exited"]:
@@ -194,6 +196,8 @@ class MergeEnv(AbstractEnv):
         obs = self._observe()
         team = float(rewards[acting].mean()) if acting.any() else 0.0
         info = self._info(final=self.done, rewards=rewards, crashed=crashed)
+        if regional is not None:
+            info["regional_rewards"] = regional.astype(np.float32)
         return obs, team, terminated, truncated, info
 
     # ------------------------------------------------------------------ reward (paper eq. 2)
@@ -217,6 +221,25 @@ class MergeEnv(AbstractEnv):
             lane=np.array([row[v.lane_index] for v in vehicles], dtype=np.int64),
             present=np.ones(len(vehicles), dtype=bool))
         return out
+
+    def _regional_rewards(self, rewards: np.ndarray, acting: np.ndarray) -> np.ndarray:
+        """[A]: MARL_CAVs' regional reward (``ldpd.envs.reward.regional_rewards``), with the
+        neighbours from highway-env's ``Road.neighbour_vehicles`` on the road as it is now."""
+        spec, lanes = self.spec_road, self.spec_road.lanes
+        row = self._lane_row
+        slot_of = {id(v): i for i, v in enumerate(self.cavs)}
+        neighbours = np.full((self.n_slots, 4), -1, dtype=np.int64)
+        for i in np.flatnonzero(acting):
+            v = self.cavs[i]
+            own, side = lanes_looked_at(np, spec, np.array(row[v.lane_index]),
+                                        np.array(v.position[0]))
+            for j, lane in enumerate((int(own), int(side))):
+                if lane < 0:
+                    continue
+                for k, u in enumerate(self.road.neighbour_vehicles(v, lanes[lane].index)):
+                    if u is not None and getattr(u, "ldpd_kind", None) == CAV:
+                        neighbours[i, 2 * j + k] = slot_of[id(u)]
+        return regional_rewards(np, rewards, neighbours, acting)
 
     # ------------------------------------------------------------------ observation
     def _observe(self) -> np.ndarray:

@@ -69,3 +69,59 @@ def reward_terms(*, crashed: bool, speed: float, headway: float, on_merge_lane: 
                       merge_end=merge_end, merge_length=merge_length, speed_range=speed_range,
                       headway_time=headway_time, weights=weights)
     return {k: float(v) for k, v in r.items()}
+
+
+# ---------------------------------------------------------------------- regional reward
+# MARL_CAVs' ``regionalR`` (merge_env_v1._regional_reward), which its MAACKTR trains on: each
+# CAV's reward is the mean of the eq. 2 rewards of itself and of the CAVs among its neighbours,
+# the vehicles just ahead of and behind it (highway-env's neighbour_vehicles) on its own lane
+# and on one side lane.
+
+def side_lanes(road: RoadSpec) -> tuple[np.ndarray, int, int, float]:
+    """The side lane each lane's vehicles look at, as lane rows (``road.lanes`` order):
+    ``(side [L], ab, kb, ramp_end)``. ``side``: highway-env's ``side_lanes(lane)[0]`` (the
+    lane to the left, else to the right, in the same segment), -1 if none. Where that is none,
+    MARL_CAVs' two ramp rules: the main lane beside the ramp (row ``ab``) looks at the ramp's
+    converging lane (row ``kb``) once x > ``ramp_end`` (the ramp's straight part ends), and the
+    converging lane looks at that main lane."""
+    rows = {lane.index: i for i, lane in enumerate(road.lanes)}
+    side = np.full(len(road.lanes), -1, dtype=np.int64)
+    for lane in road.lanes:
+        a, b, i = lane.index
+        for j in (i - 1, i + 1):
+            if (a, b, j) in rows:
+                side[rows[lane.index]] = rows[(a, b, j)]
+                break
+    ab, kb = rows[("a", "b", road.main_lanes - 1)], rows[("k", "b", 0)]
+    return side, ab, kb, float(road.lane("j-k-0").x1)
+
+
+def lanes_looked_at(xp, road: RoadSpec, ego_lane, ego_x):
+    """``(own, side)`` lane rows of egos ``[...]`` for the regional reward (side: -1 if none)."""
+    side, ab, kb, ramp_end = _side_cache(road)
+    s = (side if xp is np else xp.t(side))[ego_lane]
+    s = xp.where((s < 0) & (ego_lane == ab) & (ego_x > ramp_end), kb, s)
+    s = xp.where((s < 0) & (ego_lane == kb), ab, s)
+    return ego_lane, s
+
+
+_SIDE: dict = {}
+
+
+def _side_cache(road: RoadSpec):
+    key = id(road)
+    if key not in _SIDE or _SIDE[key][0] is not road:
+        _SIDE[key] = (road, side_lanes(road))
+    return _SIDE[key][1]
+
+
+def regional_rewards(xp, local, neighbour_slot, acting):
+    """Each acting CAV's regional reward ``[..., A]``: the mean of ``local [..., A]`` over
+    itself and its neighbours ``neighbour_slot [..., A, M]`` (their agent slots, -1 for an HV,
+    an obstacle or none; only acting CAVs count); 0 where not ``acting``."""
+    A = local.shape[-1]
+    # adj[..., a, b]: CAV b is one of a's neighbours (a vehicle is one neighbour at most once)
+    adj = (neighbour_slot[..., :, :, None] == xp.arange(A)[None, None, :]).any(axis=-2)
+    adj = adj & acting[..., None, :]
+    total = local + xp.where(adj, local[..., None, :], 0.0).sum(axis=-1)
+    return xp.where(acting, total / (1 + adj.sum(axis=-1)), 0.0)

@@ -29,8 +29,8 @@ from torchrl.data import Binary, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISODE_KEYS,
-                        EPISODE_SEED, N_ACTIONS, OBSERVATION, REWARD, STATE, TERMINATED,
-                        TRUNCATED)
+                        EPISODE_SEED, N_ACTIONS, OBSERVATION, REGIONAL_REWARD, REWARD, STATE,
+                        TERMINATED, TRUNCATED)
 
 from . import config as C
 from .merge import OBS_FEATURES, STATE_FEATURES, MergeEnv
@@ -40,13 +40,15 @@ from .scene import Scene
 
 
 def merge_specs(batch_shape, n_agents: int, k_obs: int, n_state: int,
-                device: str | torch.device = "cpu") -> dict[str, Composite]:
+                device: str | torch.device = "cpu", regional: bool = False) -> dict[str, Composite]:
     """The TorchRL specs of an ldpd env of batch ``batch_shape`` (``()`` for ``MergeTorchEnv``,
     ``(B,)`` for the batched envs): ``observation_spec``, ``action_spec``, ``reward_spec`` and
     ``done_spec``, each a ``Composite`` of that batch shape, its ``"agents"`` group of shape
-    ``(*batch_shape, n_agents)`` (the keys in the module docstring)."""
+    ``(*batch_shape, n_agents)`` (the keys in the module docstring); with ``regional`` a
+    second reward, ``("agents", "regional_reward")``."""
     bs, A = tuple(batch_shape), int(n_agents)
     ag = (*bs, A)
+    rewards = [REWARD[1]] + ([REGIONAL_REWARD[1]] if regional else [])
 
     def agents(**leaves) -> Composite:
         return Composite(leaves, shape=ag, device=device)
@@ -66,8 +68,9 @@ def merge_specs(batch_shape, n_agents: int, k_obs: int, n_state: int,
         }, shape=bs, device=device),
         "action_spec": Composite({AGENTS: agents(**{ACTION[1]: Categorical(
             n=N_ACTIONS, shape=ag, dtype=torch.int64, device=device)})}, shape=bs, device=device),
-        "reward_spec": Composite({AGENTS: agents(**{REWARD[1]: Unbounded(
-            shape=(*ag, 1), dtype=torch.float32, device=device)})}, shape=bs, device=device),
+        "reward_spec": Composite({AGENTS: agents(**{k: Unbounded(
+            shape=(*ag, 1), dtype=torch.float32, device=device) for k in rewards})},
+            shape=bs, device=device),
         "done_spec": Composite(
             {k: Categorical(n=2, shape=(*bs, 1), dtype=torch.bool, device=device)
              for k in (DONE, TERMINATED, TRUNCATED)}, shape=bs, device=device),
@@ -105,7 +108,8 @@ class MergeEnvBase(EnvBase):
         self.n_agents = C.max_agents(cfg)
         self.n_state = C.max_vehicles(cfg)
         self.k_obs = int(cfg["obs_vehicles"])
-        specs = merge_specs(self.batch_size, self.n_agents, self.k_obs, self.n_state, self.device)
+        specs = merge_specs(self.batch_size, self.n_agents, self.k_obs, self.n_state, self.device,
+                            regional=bool(cfg["regional_reward"]))
         for name, spec in specs.items():
             setattr(self, name, spec)
 
@@ -173,6 +177,8 @@ class MergeTorchEnv(MergeEnvBase):
         }
         if reward is not None:
             agents[REWARD[1]] = torch.from_numpy(reward).unsqueeze(-1)
+            if "regional_rewards" in info:
+                agents[REGIONAL_REWARD[1]] = torch.from_numpy(info["regional_rewards"]).unsqueeze(-1)
         return TensorDict(
             {AGENTS: TensorDict(agents, batch_size=[self.n_agents]),
              STATE: torch.from_numpy(info["state"]),

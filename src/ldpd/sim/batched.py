@@ -49,13 +49,14 @@ from ldpd.envs import config as C
 from ldpd.envs.merge import STATE_FEATURES
 from ldpd.envs.metrics import (ABSENT, ELSEWHERE, ON_CONFLICT_LANE, ON_MERGE_LANE,
                                average_speed, episode_metrics, merge_pet_batch)
-from ldpd.envs.reward import agent_rewards
+from ldpd.envs.reward import agent_rewards, lanes_looked_at, regional_rewards
 from ldpd.envs.road import road_spec
 from ldpd.envs.scene import CAV, HV, Scene
 from ldpd.envs.spawn import draw_episode
 from ldpd.envs.torchrl_env import MergeEnvBase
 from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISODE_KEYS,
-                        EPISODE_SEED, OBSERVATION, REWARD, STATE, TERMINATED, TRUNCATED)
+                        EPISODE_SEED, OBSERVATION, REGIONAL_REWARD, REWARD, STATE, TERMINATED,
+                        TRUNCATED)
 
 from . import physics as P
 from . import xp as X
@@ -424,6 +425,24 @@ class BatchedMergeEnv(BatchedEnvBase):
             merge_lane=st.lanes.h.merge_lane, x=x, lane=lane, present=self._blocks(st.present),
             acting=acting)
 
+    def regional(self, rewards, acting):
+        """[B, A]: MARL_CAVs' regional reward (``ldpd.envs.reward.regional_rewards``) from
+        ``rewards`` [B, A], the neighbours found as highway-env's ``Road.neighbour_vehicles``
+        finds them (``physics._Ctx.neigh``) on the road as it is now."""
+        xp, st, B, N, A = self.xp, self.st, self.B, self.n_per, self.n_agents
+        e = ((xp.arange(B) * N)[:, None] + xp.arange(A)[None, :]).reshape(-1)
+        own, side = lanes_looked_at(xp, self.spec_road, st.lane[e], st.x[e])
+        ctx = P._Ctx(st)
+        cols = []
+        for lane in (own, side):
+            f, r = ctx.neigh(e, xp.where(lane >= 0, lane, own))
+            for k in (f, r):
+                cav = ((k >= 0) & (k < B * N) & (k % N < A)
+                       & (st.kind[xp.clip(k, 0, B * N - 1)] == CAV) & (lane >= 0))
+                cols.append(xp.where(cav, k % N, -1))
+        neighbours = xp.stack(cols, axis=1).reshape(B, A, 4)
+        return regional_rewards(xp, rewards, neighbours, acting)
+
     # ------------------------------------------------------------------ stepping
     def step_arrays(self, actions):
         """One decision for every env (actions [B, A] in the state's namespace). Returns a dict
@@ -444,6 +463,8 @@ class BatchedMergeEnv(BatchedEnvBase):
 
         def before_exit(_st):
             out["rewards"] = self.rewards(acting)
+            if self.cfg["regional_reward"]:
+                out["regional_rewards"] = self.regional(out["rewards"], acting)
 
         present_before = None
         a = xp.asarray(actions).reshape(-1)
@@ -542,7 +563,7 @@ class BatchedMergeEnv(BatchedEnvBase):
         self._last = out
         return out
 
-    def _obs_td(self, reward=None, episode=None, envs=None) -> TensorDict:
+    def _obs_td(self, reward=None, episode=None, envs=None, regional=None) -> TensorDict:
         B, A = self.B, self.n_agents
         obs, mask, state = self._outputs(envs)
         agents = {OBSERVATION[1]: self._tt(obs, torch.float32),
@@ -550,6 +571,8 @@ class BatchedMergeEnv(BatchedEnvBase):
                   ALIVE[1]: self._tt(X.copy(self.alive), torch.bool)}  # no shared memory
         if reward is not None:
             agents[REWARD[1]] = self._tt(reward, torch.float32).unsqueeze(-1)
+        if regional is not None:
+            agents[REGIONAL_REWARD[1]] = self._tt(regional, torch.float32).unsqueeze(-1)
         if episode is None:
             ep = {k: torch.zeros(B, 1, dtype=torch.float32, device=self.device)
                   for k in EPISODE_KEYS}
@@ -578,7 +601,8 @@ class BatchedMergeEnv(BatchedEnvBase):
         act = act.detach().cpu().numpy().astype(np.int64) if self.xp is np else act.to(
             self.st.x.device, torch.int64)
         out = self.step_arrays(act)
-        td = self._obs_td(reward=out["rewards"], episode=out["episode"])
+        td = self._obs_td(reward=out["rewards"], episode=out["episode"],
+                          regional=out.get("regional_rewards"))
         for key in (TERMINATED, TRUNCATED, DONE):
             td.set(key, self._tt(out[key], torch.bool).reshape(self.B, 1))
         return td

@@ -37,7 +37,8 @@ from ldpd.envs import config as C
 from ldpd.envs.merge import OBS_FEATURES, STATE_FEATURES
 from ldpd.envs.scene import Scene
 from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISODE_KEYS,
-                        N_ACTIONS, OBSERVATION, REWARD, STATE, TERMINATED, TRUNCATED)
+                        N_ACTIONS, OBSERVATION, REGIONAL_REWARD, REWARD, STATE, TERMINATED,
+                        TRUNCATED)
 
 from . import physics as P
 from . import xp as X
@@ -54,6 +55,7 @@ _BUFFERS = {  # name -> (dtype, trailing shape from (A, K, F, S))
     "alive": (np.bool_, lambda A, K, F, S: (A,)),
     "state": (np.float32, lambda A, K, F, S: (S, len(STATE_FEATURES))),
     "reward": (np.float32, lambda A, K, F, S: (A,)),
+    "regional_reward": (np.float32, lambda A, K, F, S: (A,)),  # with regional_reward only
     "terminated": (np.bool_, lambda A, K, F, S: ()),
     "truncated": (np.bool_, lambda A, K, F, S: ()),
     "done": (np.bool_, lambda A, K, F, S: ()),
@@ -92,10 +94,12 @@ def _worker(conn, config, n, offset, seed, pet, bufs):
             bufs["state"][rows] = env.global_state(envs)
         bufs["alive"][sl] = env.alive
         if out is None:
-            for k in ("reward", "terminated", "truncated", "done", "episode"):
+            for k in ("reward", "regional_reward", "terminated", "truncated", "done", "episode"):
                 bufs[k][sl] = 0
         else:
             bufs["reward"][sl] = out["rewards"]
+            if "regional_rewards" in out:
+                bufs["regional_reward"][sl] = out["regional_rewards"]
             for k in ("terminated", "truncated", "done"):
                 bufs[k][sl] = out[k]
             bufs["episode"][sl] = np.stack([out["episode"][k] for k in EPISODE_KEYS], axis=1)
@@ -286,6 +290,8 @@ class WorkerBatchedEnv(BatchedEnvBase):
                   ALIVE[1]: t("alive")}
         if stepped:
             agents[REWARD[1]] = t("reward").unsqueeze(-1)
+            if self.cfg["regional_reward"]:
+                agents[REGIONAL_REWARD[1]] = t("regional_reward").unsqueeze(-1)
         ep = t("episode").to(torch.float32)
         td = TensorDict(
             {AGENTS: TensorDict(agents, batch_size=[B, A], device=d),

@@ -25,8 +25,9 @@ from torchrl.objectives import A2CLoss
 from torchrl.objectives.multiagent import MAPPOLoss
 from torchrl.objectives.value import MultiAgentGAE
 
-from .config import ALGORITHMS, algo_config, algo_schema
+from ldpd.vocab import REGIONAL_REWARD
 
+from .config import ALGORITHMS, algo_config, algo_schema
 from .distill import kl_to_teacher
 from .kfac import KFACOptimizer
 from .networks import ACTOR_KEYS
@@ -47,23 +48,30 @@ ALIVE = ("agents", "alive")
 def prepare_batch(batch: TensorDictBase, reward_scale: float,
                   reward_type: str = "local") -> TensorDictBase:
     """Per-agent done flags (a CAV that crashed or left is terminal for its slot while the
-    episode goes on) and the scaled reward the losses train on: each CAV's own (``local``) or
+    episode goes on) and the scaled reward the losses train on: each CAV's own (``local``),
     the team's (``global``: the mean over the CAVs acting at that step, given to each of them,
-    the env's own team reward). Only the training batch gets them: the env itself keeps done at
-    the root."""
+    the env's own team reward) or the env's regional one (``regional``: the mean over itself and
+    the CAVs around it, ``ldpd.envs.reward.regional_rewards``). Only the training batch gets
+    them: the env itself keeps done at the root."""
     nxt = batch.get("next")
     alive_next = nxt.get(ALIVE).unsqueeze(-1)
     for key in ("done", "terminated"):
         root = nxt.get(key).unsqueeze(-2).expand(alive_next.shape)
         nxt.set(("agents", key), root | ~alive_next)
     reward = nxt.get(("agents", "reward"))
-    if reward_type == "global":
+    if reward_type == "regional":
+        reward = nxt.get(REGIONAL_REWARD, None)
+        if reward is None:
+            raise ValueError("algo.reward_type=regional: the batch has no "
+                             f"{REGIONAL_REWARD} (build the env with regional_reward=True)")
+    elif reward_type == "global":
         acting = batch.get(ALIVE).unsqueeze(-1)  # the slots that acted (the others have 0)
         count = acting.sum(-2, keepdim=True).clamp_min(1)
         team = torch.where(acting, reward, 0.0).sum(-2, keepdim=True) / count
         reward = torch.where(acting, team.expand_as(reward), 0.0)
     elif reward_type != "local":
-        raise ValueError(f"algo.reward_type={reward_type!r}: allowed values are local, global")
+        raise ValueError(f"algo.reward_type={reward_type!r}: allowed values are local, global, "
+                         "regional")
     nxt.set(("agents", "reward"), reward * reward_scale)
     return batch
 

@@ -33,14 +33,15 @@ class AlgoConfig:
     minibatches: int = 1
     normalize_advantage: bool = False  # over alive slots only
     # What each CAV's loss trains on (MARL_CAVs' reward_type): "local", its own eq. 2 reward;
-    # "global", the team's (the mean over the CAVs acting at that step: its MAPPO's global_R).
+    # "global", the team's (the mean over the CAVs acting at that step: its MAPPO's global_R);
+    # "regional", the mean over itself and the CAVs around it (its MAACKTR's regionalR).
     reward_type: str = "local"
     # False: the student's distribution ignores the env's action mask (MARL_CAVs'
     # action_masking = False); an unavailable action is then a no-op in the env.
     action_masking: bool = True
 
 
-REWARD_TYPES = ("local", "global")
+REWARD_TYPES = ("local", "global", "regional")
 
 
 @dataclass

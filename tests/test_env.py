@@ -398,3 +398,49 @@ def test_regional_reward_same_on_both_backends_over_episodes(scenario, density):
         if term or trunc:
             env.reset(seed=step + 1)
     assert equal == 60 and differs > 30  # the same, and not the local reward under another name
+
+
+@pytest.mark.parametrize("scenario", [1, 2])
+def test_unavailable_actions_are_no_ops_on_both_backends(scenario):
+    """algo.action_masking=false (the lineage's) lets a student pick an action the mask
+    forbids (a lane that does not exist, FASTER at the top speed): highway-env then keeps the
+    lane / speed, as IDLE would, and the batched backend does the same, step for step."""
+    from ldpd.sim import SimState
+    from ldpd.sim.batched import BatchedMergeEnv
+
+    cfg = {"scenario": scenario, "density": "medium"}
+    env = MergeEnv(cfg)
+    be = BatchedMergeEnv(cfg, num_envs=1, seed=0, pet=False)
+    rng = np.random.default_rng(3)
+    env.reset(seed=0)
+    unavailable = 0
+    for step in range(60):
+        mask = env.action_masks()
+        a = rng.integers(0, 5, size=env.n_slots)
+        unavailable += int((~mask[np.arange(env.n_slots), a] & env._alive).sum())
+        be.load_state(0, SimState.from_env(env), n_cav=env.n_cav)
+        be.step_arrays(a[None])
+        _, _, term, trunc, _ = env.step(a)
+        st, sc = be.st.block(0).numpy(), env.scene()
+        rows = {int(v): i for i, v in enumerate(st.vid) if st.present[i]}
+        assert set(rows) == set(sc.vid.tolist())
+        idx = np.array([rows[int(v)] for v in sc.vid], dtype=np.int64)
+        np.testing.assert_allclose(st.x[idx], sc.x, atol=1e-3)
+        np.testing.assert_allclose(st.y[idx], sc.y, atol=1e-3)
+        assert (st.lane[idx] == sc.lane).all()
+        if term or trunc:
+            env.reset(seed=step + 1)
+    assert unavailable > 20
+    # on a constructed state: LANE_LEFT from the leftmost lane and FASTER at the top speed
+    from scenes import make_env as scene_env, place
+    moved = []
+    for action in (IDLE, LANE_LEFT, FASTER):
+        e = scene_env(scenario=1, n_cav=1, n_hv=1)
+        place(e, 0, "a-b-0", 100.0, 30.0)
+        place(e, 1, "a-b-0", 5.0, 10.0)
+        assert not e.action_masks()[0, LANE_LEFT] and not e.action_masks()[0, FASTER]
+        e.step(np.array([action]))
+        v = e.road.vehicles[0]
+        moved.append((round(float(v.position[0]), 6), round(float(v.position[1]), 6),
+                      v.lane_index, v.target_speed))
+    assert moved[0] == moved[1] == moved[2]

@@ -61,6 +61,9 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     # the lineage's reward and masking switches: a row of their own
     _run(tmp_path / "runs", "maa2c_global", "maa2c", 0, 66.0, 1.0,
          algo={"name": "maa2c", "reward_type": "global", "action_masking": False})
+    # evaluated with sampled actions (the lineage's way): another row, never pooled
+    _run(tmp_path / "runs", "maa2c_sampled", "maa2c", 2000, 88.0, 1.0,
+         eval={"deterministic": False})
     ev = tmp_path / "runs" / "expert_s1_easy"
     ev.mkdir()
     (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
@@ -87,6 +90,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "maa2c[train.episodes=5000] | 33.00 (n=1) / 67.52" in text
     assert ("maa2c[algo.reward_type=global,algo.action_masking=False] | 66.00 (n=1) / 67.52"
             in text)
+    assert "maa2c[eval.deterministic=False] | 88.00 (n=1) / 67.52" in text
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
     assert ("| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6]) | "
             "50% (n=1) / 98% |") in text

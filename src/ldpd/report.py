@@ -42,7 +42,8 @@ VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0,
                 "train.update_schedule": "batch", "env.num_envs": 8, "safety.students": False,
                 "teacher.model": "ldpd_expert/v1", "teacher.query": "every",
                 "teacher.expert.cruise_speed": 25.0, "teacher.expert.time_gap": 1.0,
-                "env.speed_limit": 30.0, "algo.reward_type": "local", "algo.action_masking": True}
+                "env.speed_limit": 30.0, "algo.reward_type": "local", "algo.action_masking": True,
+                "eval.deterministic": True}
 
 # ---------------------------------------------------------------------- the paper's numbers
 # Table I: success rate (%) by scenario, model, density

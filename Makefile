@@ -23,8 +23,10 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python -m ldpd.run experiment=demo
 
+# Two workers, one file each at a time (a file's module fixtures train once): the suite's
+# ~13 min on one core of this 2-core VM become ~7.
 test: $(STAMP)
-	$(BIN)/python -m pytest tests
+	$(BIN)/python -m pytest -n 2 --dist loadfile tests
 
 bench: $(STAMP)
 	$(BIN)/python -m ldpd.bench

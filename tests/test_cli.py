@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 import os
 import subprocess
 import sys
@@ -230,11 +231,27 @@ PINNED = Path(__file__).parent / "data" / "pinned"
 NOT_PINNED = {"sps", "approx_kl", "clipfrac", "explained_variance"}
 
 
+def _same_figure(got, want) -> bool:
+    """Equal, or for real numbers equal to 0.5% relative: the same seed gives the same run
+    bit for bit on one machine, but another CPU's kernels (AVX2 against AVX-512) round the
+    losses differently in the 7th digit, and LDPD's 16 steps a batch carry it to the 3rd (on
+    an AMD EPYC VM: 9 figures differ, by 1e-6 to 1.5e-3, none of them an evaluation)."""
+    if got == want:
+        return True
+    try:
+        g, w = float(got), float(want)
+    except (TypeError, ValueError):
+        return False
+    if isinstance(want, int) or (isinstance(want, str) and want.lstrip("-").isdigit()):
+        return False  # counts (episodes, frames, decisions) are exact everywhere
+    return g == pytest.approx(w, rel=5e-3, abs=1e-6) or (math.isnan(g) and math.isnan(w))
+
+
 def assert_matches_pinned(run_dir: Path, name: str) -> None:
     ref = PINNED / name
     got_eval = json.loads((run_dir / "eval.json").read_text())
     for key, value in json.loads((ref / "eval.json").read_text()).items():  # new keys may exist
-        assert got_eval[key] == value, (name, key)
+        assert _same_figure(got_eval[key], value), (name, key, got_eval[key], value)
     with (ref / "metrics.csv").open() as f:
         want = list(csv.DictReader(f))
     got = rows(run_dir)
@@ -245,7 +262,7 @@ def assert_matches_pinned(run_dir: Path, name: str) -> None:
                 continue
             if key not in g and key.startswith("teacher/"):  # the vectorised expert makes no
                 continue  # LLM requests: the request layer's counters are not written
-            assert g[key] == value, (name, w["episode"], key)
+            assert _same_figure(g[key], value), (name, w["episode"], key, g[key], value)
     files = sorted(p.name for p in (run_dir / "mcap").iterdir())
     assert files == (ref / "mcap_files.txt").read_text().split()
 

@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=maa2c
+- scenario=1
+- density=easy
+- seed=0
+- algo.reward_type=global
+- algo.action_masking=False
+- train.progress=log

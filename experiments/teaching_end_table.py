@@ -9,7 +9,7 @@ RUNS = {  # variant: its run directories under results/, {} the seed
     "full (default), teacher acting": "results/paper_s1_easy/ldpd_lineage_hv_seed{}_population",
     "full, students acting": "results/paper_s1_easy/ldpd_execute_student_seed{}_population",
     "extra_steps=kl, teacher acting":
-        "results/paper_s1_easy/ldpd_extra_steps_kl_seed{}_population",  
+        "results/paper_s1_easy/ldpd_extra_steps_kl_seed{}_population",  # whole (5th session)
     "update_epochs=1 update_minibatches=1, teacher acting":
         "results/ablation_teaching_end_partial/ldpd_teach_updates1_seed{}_population",
 }

@@ -309,6 +309,8 @@ def test_vectorised_road_matches_highway_env_road(scenario):
     ({"lane_widht": 4}, ["lane_widht", "allowed keys", "lane_width"]),
     ({"hv_params": {"POLITENES": 1}}, ["POLITENES", "POLITENESS"]),
     ({"policy_frequency": 4}, ["simulation_frequency=15", "policy_frequency=4"]),
+    ({"regional_reward": 3}, ["regional_reward=3", "true or false"]),
+    ({"remove_exited": "no"}, ["remove_exited='no'", "true or false"]),
 ])
 def test_bad_config_names_key_and_allowed(cfg, words):
     with pytest.raises(ConfigError) as e:

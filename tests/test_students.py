@@ -334,3 +334,19 @@ def test_extra_kl_steps_without_any_valid_label_change_nothing(batch):
                     list(distil.actor.parameters()) + list(distil.critic.parameters())):
         assert torch.allclose(a, b, atol=1e-6)
     assert "loss_kl_teacher" not in logs
+
+
+def test_regional_env_when_the_override_also_asks_for_it():
+    """algo.reward_type=regional next to env.overrides.regional_reward=true: one value for the
+    env, not two (it was a TypeError: multiple values for one keyword)."""
+    from ldpd.config import compose_config
+    from ldpd.trainer import build_env
+
+    cfg = compose_config(["experiment=smoke", "algo=maacktr", "algo.reward_type=regional",
+                          "+env.overrides.regional_reward=true"])
+    env = build_env(cfg, 2, 0, backend="batched", regional=True)
+    try:
+        assert env.cfg["regional_reward"] is True
+        assert ("agents", "regional_reward") in env.reward_spec.keys(True, True)
+    finally:
+        env.close()

@@ -95,7 +95,7 @@ def build_env(cfg, num_envs: int, seed: int, teacher=None, record: dict | None =
                     labels=str(cfg.teaching.labels) if teacher is not None else "sync",
                     group_seeds=group_seeds,
                     device=str(device) if backend == "batched" else "cpu",
-                    **env_overrides(cfg), **({"regional_reward": True} if regional else {}))
+                    **{**env_overrides(cfg), **({"regional_reward": True} if regional else {})})
 
 
 def build_students(cfg, env, device: torch.device | str = "cpu"):

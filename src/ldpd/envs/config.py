@@ -161,6 +161,9 @@ def validate_config(overrides: dict | None, base: dict | None = None) -> dict:
         else:
             cfg[key] = copy.deepcopy(value)
 
+    for key, default in LDPD_DEFAULTS.items():  # switches are booleans, not truthy values
+        if isinstance(default, bool) and not isinstance(cfg[key], bool):
+            raise ConfigError(f"{key}={cfg[key]!r}: expected true or false")
     if cfg["scenario"] not in SCENARIOS or isinstance(cfg["scenario"], bool):
         raise ConfigError(f"scenario={cfg['scenario']!r}: allowed values are 1, 2")
     if cfg["density"] not in DENSITIES:

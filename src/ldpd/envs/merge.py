@@ -25,7 +25,7 @@ from ldpd.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, N_ACTIONS, SLOWER
 
 from . import config as C
 from .metrics import EpisodeStats
-from .reward import agent_rewards, lanes_looked_at, regional_rewards, reward_terms
+from .reward import agent_rewards, regional_rewards, reward_terms, side_lane
 from .road import build_road, road_spec
 from .scene import CAV, HV, Scene
 from .spawn import draw_episode
@@ -225,15 +225,16 @@ class MergeEnv(AbstractEnv):
     def _regional_rewards(self, rewards: np.ndarray, acting: np.ndarray) -> np.ndarray:
         """[A]: MARL_CAVs' regional reward (``ldpd.envs.reward.regional_rewards``), with the
         neighbours from highway-env's ``Road.neighbour_vehicles`` on the road as it is now."""
-        spec, lanes = self.spec_road, self.spec_road.lanes
-        row = self._lane_row
+        lanes = self.spec_road.lanes
         slot_of = {id(v): i for i, v in enumerate(self.cavs)}
         neighbours = np.full((self.n_slots, 4), -1, dtype=np.int64)
-        for i in np.flatnonzero(acting):
+        idx = np.flatnonzero(acting)
+        own = np.array([self._lane_row[self.cavs[i].lane_index] for i in idx], dtype=np.int64)
+        side = side_lane(np, self.spec_road, own,
+                         np.array([self.cavs[i].position[0] for i in idx], dtype=float))
+        for i, pair in zip(idx, zip(own.tolist(), side.tolist())):
             v = self.cavs[i]
-            own, side = lanes_looked_at(np, spec, np.array(row[v.lane_index]),
-                                        np.array(v.position[0]))
-            for j, lane in enumerate((int(own), int(side))):
+            for j, lane in enumerate(pair):
                 if lane < 0:
                     continue
                 for k, u in enumerate(self.road.neighbour_vehicles(v, lanes[lane].index)):

@@ -13,6 +13,8 @@ backend (``[B, A]`` arrays or tensors) evaluate the same expressions.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from .road import RoadSpec
@@ -77,6 +79,7 @@ def reward_terms(*, crashed: bool, speed: float, headway: float, on_merge_lane: 
 # the vehicles just ahead of and behind it (highway-env's neighbour_vehicles) on its own lane
 # and on one side lane.
 
+@functools.lru_cache(maxsize=8)  # RoadSpec is frozen: one table per road
 def side_lanes(road: RoadSpec) -> tuple[np.ndarray, int, int, float]:
     """The side lane each lane's vehicles look at, as lane rows (``road.lanes`` order):
     ``(side [L], ab, kb, ramp_end)``. ``side``: highway-env's ``side_lanes(lane)[0]`` (the
@@ -96,23 +99,13 @@ def side_lanes(road: RoadSpec) -> tuple[np.ndarray, int, int, float]:
     return side, ab, kb, float(road.lane("j-k-0").x1)
 
 
-def lanes_looked_at(xp, road: RoadSpec, ego_lane, ego_x):
-    """``(own, side)`` lane rows of egos ``[...]`` for the regional reward (side: -1 if none)."""
-    side, ab, kb, ramp_end = _side_cache(road)
+def side_lane(xp, road: RoadSpec, ego_lane, ego_x):
+    """The side lane row that egos ``[...]`` (lane rows, x) look at for the regional reward,
+    -1 if none (their own lane is the other one they look at)."""
+    side, ab, kb, ramp_end = side_lanes(road)
     s = (side if xp is np else xp.t(side))[ego_lane]
     s = xp.where((s < 0) & (ego_lane == ab) & (ego_x > ramp_end), kb, s)
-    s = xp.where((s < 0) & (ego_lane == kb), ab, s)
-    return ego_lane, s
-
-
-_SIDE: dict = {}
-
-
-def _side_cache(road: RoadSpec):
-    key = id(road)
-    if key not in _SIDE or _SIDE[key][0] is not road:
-        _SIDE[key] = (road, side_lanes(road))
-    return _SIDE[key][1]
+    return xp.where((s < 0) & (ego_lane == kb), ab, s)
 
 
 def regional_rewards(xp, local, neighbour_slot, acting):

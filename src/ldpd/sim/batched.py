@@ -49,7 +49,7 @@ from ldpd.envs import config as C
 from ldpd.envs.merge import STATE_FEATURES
 from ldpd.envs.metrics import (ABSENT, ELSEWHERE, ON_CONFLICT_LANE, ON_MERGE_LANE,
                                average_speed, episode_metrics, merge_pet_batch)
-from ldpd.envs.reward import agent_rewards, lanes_looked_at, regional_rewards
+from ldpd.envs.reward import agent_rewards, regional_rewards, side_lane
 from ldpd.envs.road import road_spec
 from ldpd.envs.scene import CAV, HV, Scene
 from ldpd.envs.spawn import draw_episode
@@ -431,7 +431,8 @@ class BatchedMergeEnv(BatchedEnvBase):
         finds them (``physics._Ctx.neigh``) on the road as it is now."""
         xp, st, B, N, A = self.xp, self.st, self.B, self.n_per, self.n_agents
         e = ((xp.arange(B) * N)[:, None] + xp.arange(A)[None, :]).reshape(-1)
-        own, side = lanes_looked_at(xp, self.spec_road, st.lane[e], st.x[e])
+        own = st.lane[e]
+        side = side_lane(xp, self.spec_road, own, st.x[e])
         ctx = P._Ctx(st)
         cols = []
         for lane in (own, side):

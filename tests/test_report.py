@@ -109,6 +109,25 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert not (out / "fig4_entropy.png").exists()  # no metrics.csv here has the column
 
 
+def test_sampled_re_evaluation_is_its_own_row_without_a_curve(tmp_path):
+    # experiments/eval_sampled.py: the final checkpoint again with sampled actions, written
+    # beside the run's (argmax) eval.json; the run itself counts once in each row
+    for s, r in ((0, 10.0), (2000, 20.0), (2021, 30.0)):
+        d = _run(tmp_path / "runs", f"ldpd_{s}", "ldpd", s, r, 0.9)
+        (d / "eval_sampled.json").write_text(json.dumps({
+            "algo": "ldpd", "scenario": 1, "density": "easy", "seed": s, "deterministic": False,
+            "reward": r + 60, "collision_rate": 0.0, "success_rate": 1.0, "avg_speed": 25.0,
+            "avg_pet": 6.0}))
+    text = report([tmp_path / "runs"], tmp_path / "report").read_text()
+    assert "| easy | Ours (ldpd) | 20.00 ± 24.84 (n=3) / 80.44 |" in text
+    assert "ldpd[eval.deterministic=False] | 80.00 ± 24.84 (n=3) / 80.44" in text
+    assert "0 repeats of a run" in text
+    # early exploration comes from the interval evaluations, which were not redone
+    assert "3 run directories: 3 training runs (3 of them evaluated again" in text
+    assert "| 1 | easy | ldpd | -15.00 ± 12.42 (n=3) | 20.00 ± 24.84 (n=3) |" in text
+    assert "| 1 | easy | ldpd[eval.deterministic=False] | missing | 80.00 ± 24.84 (n=3) |" in text
+
+
 def test_report_cli_bad_path_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "ldpd.report", str(tmp_path / "nope"),
                         "--out", str(tmp_path / "o")], capture_output=True, text=True)

@@ -179,7 +179,8 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
     if recorder is not None:
         recorder.close()
     result = {"algo": name, "scenario": int(cfg.scenario), "density": str(cfg.density),
-              "seed": int(cfg.seed), "backend": str(cfg.env.backend), **summarise(episodes),
+              "seed": int(cfg.seed), "backend": str(cfg.env.backend),
+              "deterministic": bool(cfg.eval.deterministic), **summarise(episodes),
               **extra}
     if teacher is not None:
         stats = teacher.stats_dict()

@@ -4,7 +4,10 @@
 
 Reads every run directory under the given paths: training runs (``ldpd.run``: ``eval.json``,
 ``metrics.csv`` and the config in ``.hydra/config.yaml`` or ``config.yaml``) and evaluations
-(``ldpd.evaluate``: drivers, and checkpoints tested on another density). Writes to ``--out``:
+(``ldpd.evaluate``: drivers, and checkpoints tested on another density). A training run's
+``eval_sampled.json`` (its final checkpoint evaluated again with the other action choice,
+``experiments/eval_sampled.py``) is a second final evaluation of that run: a row of its own,
+named by its ``eval.deterministic``, without a curve. Writes to ``--out``:
 
 * ``REPORT.md``: Tables I-V in the paper's layout, each cell this platform's mean +- the 95%
   interval over seeds (Student's t, n - 1 degrees of freedom), n, and the paper's number;
@@ -22,6 +25,7 @@ a variant (``VARIANT_KEYS``, e.g. ``ldpd[teaching.execute=student]``). A cell wi
 from __future__ import annotations
 
 import argparse
+import copy
 import csv
 import json
 import math
@@ -157,6 +161,25 @@ def method_name(cfg: dict) -> str:
     return name + variant_suffix(cfg, name)
 
 
+#: a training run's final checkpoint evaluated again with the other action choice
+#: (``experiments/eval_sampled.py``: sampled actions, as the lineage evaluates)
+SAMPLED = "eval_sampled.json"
+
+
+def _sampled_run(run: dict, path: Path) -> dict:
+    """The run once more, with its final evaluation from ``path`` and named by that
+    evaluation's ``eval.deterministic``. No curve: its interval evaluations were not redone."""
+    try:
+        result = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not JSON ({e})") from None
+    cfg = copy.deepcopy(run["cfg"])
+    cfg.setdefault("eval", {})["deterministic"] = bool(result.get("deterministic", False))
+    name = str(_get(cfg, "algo.name"))
+    return {**run, "eval": result, "cfg": cfg, "curve": None, "final_from": path.name,
+            "method": name + variant_suffix(cfg, name) if run["cfg"] else run["method"]}
+
+
 def load_runs(paths) -> list[dict]:
     """Every run directory (one with an eval.json) under ``paths``."""
     runs = []
@@ -187,6 +210,8 @@ def load_runs(paths) -> list[dict]:
                 algo = str(result.get("algo"))  # driver_expert, driver_llm, maa2c...
                 run["method"] = algo + (variant_suffix(cfg, algo) if cfg else "")
             runs.append(run)
+            if kind == "train" and (d / SAMPLED).exists():
+                runs.append(_sampled_run(run, d / SAMPLED))
     # runs of several budgets in one report: each budget but the largest is its own row (one
     # budget, e.g. all of a reproduce at budget=quarter, needs no label)
     budgets = {_get(r["cfg"], "train.episodes") for r in runs if r["kind"] == "train"}
@@ -450,7 +475,8 @@ def early_and_final(runs) -> tuple[list[str], list[dict]]:
             for m in sorted({r["method"] for r in _select(train, scenario=s, density=d)}):
                 rs = _select(train, scenario=s, density=d, method=m)
                 early = [float(np.mean([float(row["eval_reward"]) for row in r["curve"]
-                                        if float(row["episode"]) <= 4000])) for r in rs]
+                                        if float(row["episode"]) <= 4000]))
+                         for r in rs if r.get("curve")]  # a re-evaluation has no curve
                 e = mean_ci(early)
                 f = mean_ci([r["eval"]["reward"] for r in rs])
                 sc = mean_ci([r["eval"]["success_rate"] for r in rs])
@@ -478,9 +504,12 @@ def report(paths, out: Path) -> Path:
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     runs = load_runs(paths)
+    again = sum("final_from" in r for r in runs)
     parts = ["# Reproduction report", "",
-             f"{len(runs)} run directories: {sum(r['kind'] == 'train' for r in runs)} training "
-             f"runs, {sum(r['kind'] == 'eval' for r in runs)} evaluations, "
+             f"{len(runs) - again} run directories: "
+             f"{sum(r['kind'] == 'train' and 'final_from' not in r for r in runs)} training "
+             f"runs ({again} of them evaluated again, `{SAMPLED}`: their own rows), "
+             f"{sum(r['kind'] == 'eval' for r in runs)} evaluations, "
              f"{sum(r['kind'] == 'duplicate' for r in runs)} repeats of a run (not counted). Each cell: this "
              "platform's mean ± the 95% interval over seeds (n = seeds), then / the paper's "
              "number. `missing`: no run for that cell.", ""]
@@ -508,6 +537,7 @@ def report(paths, out: Path) -> Path:
     for r in sorted(runs, key=lambda r: (r["kind"], r["method"], r["scenario"], r["density"],
                                          str(r["seed"]))):
         note = f" (repeats {r['duplicate_of']}: not counted)" if r["kind"] == "duplicate" else ""
+        note += f" ({r['final_from']})" if "final_from" in r else ""
         parts.append(f"| {r['dir']}{note} | {r['method']} | {r['scenario']} | {r['density']} | "
                      f"{r['seed']} |")
     path = out / "REPORT.md"

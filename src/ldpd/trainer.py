@@ -474,7 +474,8 @@ class Trainer:
         cfg = self.cfg
         summary, episodes = self.evaluate(list(cfg.eval.seeds), phase="final")
         result = {"algo": cfg.algo.name, "scenario": int(cfg.scenario),
-                  "density": str(cfg.density), "seed": int(cfg.seed), **summary}
+                  "density": str(cfg.density), "seed": int(cfg.seed),
+                  "deterministic": bool(cfg.eval.deterministic), **summary}
         if self.teacher_cfg is not None:  # how much of the teaching was the teacher's own answer
             st = self._teacher_stats()
             result["teacher_model"] = str(self.teacher_cfg.model)

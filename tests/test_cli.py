@@ -38,9 +38,10 @@ def rows(run_dir: Path) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-# highway-env itself (the pinned numbers below were made on it; the default is batched), and its
-# 20 m/s lanes (the pins predate env.speed_limit=30)
-HIGHWAY = ("env.backend=highway", "env.speed_limit=20")
+# highway-env itself (the pinned numbers below were made on it; the default is batched), its
+# 20 m/s lanes (the pins predate env.speed_limit=30) and argmax evaluations (they predate the
+# sampled default)
+HIGHWAY = ("env.backend=highway", "env.speed_limit=20", "eval.deterministic=true")
 
 
 @pytest.fixture(scope="module")
@@ -203,18 +204,21 @@ def test_ldpd_with_an_llm_teacher_over_http(tmp_path, fake_llm):
     assert (tmp_path / "cache").exists() and any((tmp_path / "cache").rglob("*.json"))
 
 
-def test_checkpoint_scores_the_same_on_both_backends(runs):
+@pytest.mark.parametrize("deterministic", ["true", "false"])
+def test_checkpoint_scores_the_same_on_both_backends(runs, deterministic):
+    # argmax, and sampled (the default): a seed's draws depend on its seed and step only
     tmp, dirs = runs
     results = {}
     for backend in ("highway", "batched"):
-        out = tmp / f"both_{backend}"
+        out = tmp / f"both_{backend}_{deterministic}"
         r = cli("ldpd.evaluate", f"checkpoint={dirs['mappo']}", f"env.backend={backend}",
                 "eval.seeds=[0,20,40,60]", "record.enabled=false", f"hydra.run.dir={out}",
-                cwd=tmp)
+                f"eval.deterministic={deterministic}", cwd=tmp)
         assert r.returncode == 0, r.stderr[-3000:]
         results[backend] = json.loads((out / "eval.json").read_text())
     h, b = results["highway"], results["batched"]
     assert b["backend"] == "batched" and b["episodes"] == h["episodes"] == 4
+    assert h["deterministic"] is b["deterministic"] is (deterministic == "true")
     # among the HVs it was trained with (env.speed_limit=20), not today's default 30
     assert h["trained_on"]["speed_limit"] == b["trained_on"]["speed_limit"] == 20.0
     # both from the envs' float64 arrays (episode_end): equal but for summation order
@@ -279,7 +283,8 @@ def test_ldpd_batched_smoke_run_matches_pinned(tmp_path):
     # pinned when evaluations ran on highway-env (batched evaluation agrees to ~1e-16: below)
     # and one update per batch (the default again since the schedule study)
     assert_matches_pinned(train(tmp_path, "ldpd", *args, "eval.backend=highway",
-                                "train.update_schedule=batch", "env.speed_limit=20"),
+                                "train.update_schedule=batch", "env.speed_limit=20",
+                                "eval.deterministic=true"),
                           "ldpd_batched2_s2m")
 
 

@@ -61,9 +61,10 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     # the lineage's reward and masking switches: a row of their own
     _run(tmp_path / "runs", "maa2c_global", "maa2c", 0, 66.0, 1.0,
          algo={"name": "maa2c", "reward_type": "global", "action_masking": False})
-    # evaluated with sampled actions (the lineage's way): another row, never pooled
-    _run(tmp_path / "runs", "maa2c_sampled", "maa2c", 2000, 88.0, 1.0,
-         eval={"deterministic": False})
+    # evaluated with argmax actions (every run before the lineage's sampled default): another
+    # row, never pooled
+    _run(tmp_path / "runs", "maa2c_argmax", "maa2c", 2000, 88.0, 1.0,
+         eval={"deterministic": True})
     ev = tmp_path / "runs" / "expert_s1_easy"
     ev.mkdir()
     (ev / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
@@ -90,7 +91,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "maa2c[train.episodes=5000] | 33.00 (n=1) / 67.52" in text
     assert ("maa2c[algo.reward_type=global,algo.action_masking=False] | 66.00 (n=1) / 67.52"
             in text)
-    assert "maa2c[eval.deterministic=False] | 88.00 (n=1) / 67.52" in text
+    assert "maa2c[eval.deterministic=True] | 88.00 (n=1) / 67.52" in text
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
     assert ("| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6]) | "
             "50% (n=1) / 98% |") in text
@@ -109,23 +110,32 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert not (out / "fig4_entropy.png").exists()  # no metrics.csv here has the column
 
 
-def test_sampled_re_evaluation_is_its_own_row_without_a_curve(tmp_path):
-    # experiments/eval_sampled.py: the final checkpoint again with sampled actions, written
-    # beside the run's (argmax) eval.json; the run itself counts once in each row
+def test_re_evaluation_is_its_own_row_without_a_curve(tmp_path):
+    # experiments/eval_again.py: an argmax run's final checkpoint again with sampled actions
+    # (today's default), written beside its eval.json; the run counts once in each row
     for s, r in ((0, 10.0), (2000, 20.0), (2021, 30.0)):
-        d = _run(tmp_path / "runs", f"ldpd_{s}", "ldpd", s, r, 0.9)
+        d = _run(tmp_path / "runs", f"ldpd_{s}", "ldpd", s, r, 0.9, eval={"deterministic": True})
         (d / "eval_sampled.json").write_text(json.dumps({
             "algo": "ldpd", "scenario": 1, "density": "easy", "seed": s, "deterministic": False,
             "reward": r + 60, "collision_rate": 0.0, "success_rate": 1.0, "avg_speed": 25.0,
             "avg_pet": 6.0}))
     text = report([tmp_path / "runs"], tmp_path / "report").read_text()
-    assert "| easy | Ours (ldpd) | 20.00 ± 24.84 (n=3) / 80.44 |" in text
-    assert "ldpd[eval.deterministic=False] | 80.00 ± 24.84 (n=3) / 80.44" in text
+    assert "| easy | Ours (ldpd) | 80.00 ± 24.84 (n=3) / 80.44 |" in text
+    assert "ldpd[eval.deterministic=True] | 20.00 ± 24.84 (n=3) / 80.44" in text
     assert "0 repeats of a run" in text
     # early exploration comes from the interval evaluations, which were not redone
     assert "3 run directories: 3 training runs (3 of them evaluated again" in text
-    assert "| 1 | easy | ldpd | -15.00 ± 12.42 (n=3) | 20.00 ± 24.84 (n=3) |" in text
-    assert "| 1 | easy | ldpd[eval.deterministic=False] | missing | 80.00 ± 24.84 (n=3) |" in text
+    assert ("| 1 | easy | ldpd[eval.deterministic=True] | -15.00 ± 12.42 (n=3) | "
+            "20.00 ± 24.84 (n=3) |") in text
+    assert "| 1 | easy | ldpd | missing | 80.00 ± 24.84 (n=3) |" in text
+    # and the other way round: a sampled run evaluated again with argmax actions
+    d = _run(tmp_path / "more", "maa2c_0", "maa2c", 0, 40.0, 1.0, eval={"deterministic": False})
+    (d / "eval_argmax.json").write_text(json.dumps({
+        "algo": "maa2c", "scenario": 1, "density": "easy", "seed": 0, "deterministic": True,
+        "reward": 5.0, "collision_rate": 0.5, "success_rate": 0.5}))
+    text = report([tmp_path / "more"], tmp_path / "report2").read_text()
+    assert "| easy | maa2c | 40.00 (n=1) / 67.52 |" in text
+    assert "| easy | maa2c[eval.deterministic=True] | 5.00 (n=1) / 67.52 |" in text
 
 
 def test_report_cli_bad_path_is_one_line(tmp_path):

@@ -93,7 +93,12 @@ class TrainConfig:
 @dataclass
 class EvalConfig:
     seeds: list = field(default_factory=lambda: list(range(0, 600, 20)))
-    deterministic: bool = True
+    # false: actions sampled from the policy, as the lineage evaluates (MARL_CAVs' `action()`
+    # draws with np.random.choice) and so the paper's numbers. The same final checkpoints,
+    # scored both ways on the 30 final seeds, gained +11 to +53 reward sampled on every group
+    # of results/README.md (success 84-96% against 49-84%): the argmax policy gets stuck
+    # where a sampled one does not. true: argmax actions (every run before this default).
+    deterministic: bool = False
     interval_seed_offset: int = 100000  # evaluation during training uses other seeds
     backend: Optional[str] = None  # highway | batched; None: the run's env.backend
 

@@ -25,17 +25,62 @@ Act = Callable[[TensorDict, object], TensorDict]
 
 
 def student_act(actor, deterministic: bool = True, device: str | torch.device = "cpu") -> Act:
-    """The student policy as a driver; it runs on ``device`` whatever device the env is on."""
+    """The student policy as a driver; it runs on ``device`` whatever device the env is on.
+    ``deterministic``: argmax actions; otherwise sampled ones (:class:`SampledAct`)."""
     device = torch.device(device)
-    mode = ExplorationType.DETERMINISTIC if deterministic else ExplorationType.RANDOM
+    if not deterministic:
+        return SampledAct(actor, device)
 
     def act(td, env):
-        with torch.no_grad(), set_exploration_type(mode):
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             if td.device == device:
                 return actor(td)
             return actor(td.to(device)).to(td.device)
 
     return act
+
+
+class SampledAct:
+    """Actions sampled from the student's policy with noise that depends only on each
+    episode's seed and decision step (Gumbel-max over the masked logits: the policy's own
+    categorical distribution). So a sampled evaluation of a seed is the same episode on
+    either backend, alone or batched with other seeds or other runs' episodes, and two
+    checkpoints are scored on the same draws (common random numbers)."""
+
+    def __init__(self, actor, device: torch.device) -> None:
+        from ldpd.students.networks import ACTOR_KEYS, masks_actions
+
+        self.actor, self.device = actor, device
+        self.masked = masks_actions(actor)
+        self.keys = ACTOR_KEYS
+        self.seeds: list[int] = []
+        self.steps = np.zeros(0, dtype=np.int64)
+
+    def start_batch(self, seeds) -> None:
+        """A new batch of episodes, env b playing ``seeds[b]`` (``_play`` calls it)."""
+        self.seeds = [int(s) for s in seeds]
+        self.steps = np.zeros(len(self.seeds), dtype=np.int64)
+
+    def __call__(self, td, env):
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            out = self.actor(td if td.device == self.device else td.to(self.device))
+            logits = out.get(self.keys["logits"])
+            lg = logits.reshape(len(self.seeds), *logits.shape[-2:])
+            if self.masked:
+                mask = out.get(self.keys["mask"]).reshape(lg.shape).bool()
+                lg = lg.masked_fill(~mask, -math.inf)
+            u = torch.stack([torch.rand(lg.shape[1:], dtype=torch.float64, generator=g)
+                             for g in self._generators()]).clamp_min(1e-300)
+            noisy = lg.double() - torch.log(-torch.log(u)).to(lg.device)
+            action = noisy.argmax(-1).reshape(logits.shape[:-1])
+            out.set(self.keys["action"], action.to(out.get(self.keys["action"]).dtype))
+        self.steps += 1
+        return out if td.device == self.device else out.to(td.device)
+
+    def _generators(self):
+        for seed, step in zip(self.seeds, self.steps.tolist()):
+            state = np.random.SeedSequence([seed, step]).generate_state(2, np.uint64)
+            yield torch.Generator().manual_seed(int(state[0] >> np.uint64(1)))
 
 
 def run_episodes(env, act: Act, seeds, recorder=None, phase: str = "eval",
@@ -88,6 +133,8 @@ def _play(env, act: Act, seeds: list[int], recorders: list, phase: str, offsets:
     and meta are ``recorders[b]``, ``offsets[b]`` and ``metas[b]``."""
     reasoning = getattr(act, "reasoning", None)
     end_episode = getattr(act, "end_episode", None)
+    if getattr(act, "start_batch", None) is not None:  # a sampled policy's per-episode noise
+        act.start_batch(seeds)
     shape = tuple(env.batch_size)  # () for one highway env, (B,) for a batched env
     B = len(seeds)
     td = env.reset(TensorDict({EPISODE_SEED: torch.tensor(seeds).reshape(*shape, 1)

@@ -5,8 +5,8 @@
 Reads every run directory under the given paths: training runs (``ldpd.run``: ``eval.json``,
 ``metrics.csv`` and the config in ``.hydra/config.yaml`` or ``config.yaml``) and evaluations
 (``ldpd.evaluate``: drivers, and checkpoints tested on another density). A training run's
-``eval_sampled.json`` (its final checkpoint evaluated again with the other action choice,
-``experiments/eval_sampled.py``) is a second final evaluation of that run: a row of its own,
+``eval_sampled.json`` or ``eval_argmax.json`` (its final checkpoint evaluated again with the
+other action choice, ``experiments/eval_again.py``) is a second final evaluation of that run: a row of its own,
 named by its ``eval.deterministic``, without a curve. Writes to ``--out``:
 
 * ``REPORT.md``: Tables I-V in the paper's layout, each cell this platform's mean +- the 95%
@@ -47,7 +47,7 @@ VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0,
                 "teacher.model": "ldpd_expert/v1", "teacher.query": "every",
                 "teacher.expert.cruise_speed": 25.0, "teacher.expert.time_gap": 1.0,
                 "env.speed_limit": 30.0, "algo.reward_type": "local", "algo.action_masking": True,
-                "eval.deterministic": True}
+                "eval.deterministic": False}
 
 # ---------------------------------------------------------------------- the paper's numbers
 # Table I: success rate (%) by scenario, model, density
@@ -162,11 +162,12 @@ def method_name(cfg: dict) -> str:
 
 
 #: a training run's final checkpoint evaluated again with the other action choice
-#: (``experiments/eval_sampled.py``: sampled actions, as the lineage evaluates)
-SAMPLED = "eval_sampled.json"
+#: (``experiments/eval_again.py``: sampled actions for a run evaluated with argmax ones, argmax
+#: for a sampled one)
+AGAIN = ("eval_sampled.json", "eval_argmax.json")
 
 
-def _sampled_run(run: dict, path: Path) -> dict:
+def _again_run(run: dict, path: Path) -> dict:
     """The run once more, with its final evaluation from ``path`` and named by that
     evaluation's ``eval.deterministic``. No curve: its interval evaluations were not redone."""
     try:
@@ -174,7 +175,8 @@ def _sampled_run(run: dict, path: Path) -> dict:
     except json.JSONDecodeError as e:
         raise ValueError(f"{path}: not JSON ({e})") from None
     cfg = copy.deepcopy(run["cfg"])
-    cfg.setdefault("eval", {})["deterministic"] = bool(result.get("deterministic", False))
+    cfg.setdefault("eval", {})["deterministic"] = bool(
+        result.get("deterministic", path.name == "eval_argmax.json"))
     name = str(_get(cfg, "algo.name"))
     return {**run, "eval": result, "cfg": cfg, "curve": None, "final_from": path.name,
             "method": name + variant_suffix(cfg, name) if run["cfg"] else run["method"]}
@@ -210,8 +212,8 @@ def load_runs(paths) -> list[dict]:
                 algo = str(result.get("algo"))  # driver_expert, driver_llm, maa2c...
                 run["method"] = algo + (variant_suffix(cfg, algo) if cfg else "")
             runs.append(run)
-            if kind == "train" and (d / SAMPLED).exists():
-                runs.append(_sampled_run(run, d / SAMPLED))
+            if kind == "train":
+                runs += [_again_run(run, d / n) for n in AGAIN if (d / n).exists()]
     # runs of several budgets in one report: each budget but the largest is its own row (one
     # budget, e.g. all of a reproduce at budget=quarter, needs no label)
     budgets = {_get(r["cfg"], "train.episodes") for r in runs if r["kind"] == "train"}
@@ -508,7 +510,7 @@ def report(paths, out: Path) -> Path:
     parts = ["# Reproduction report", "",
              f"{len(runs) - again} run directories: "
              f"{sum(r['kind'] == 'train' and 'final_from' not in r for r in runs)} training "
-             f"runs ({again} of them evaluated again, `{SAMPLED}`: their own rows), "
+             f"runs ({again} of them evaluated again, `{'` / `'.join(AGAIN)}`: their own rows), "
              f"{sum(r['kind'] == 'eval' for r in runs)} evaluations, "
              f"{sum(r['kind'] == 'duplicate' for r in runs)} repeats of a run (not counted). Each cell: this "
              "platform's mean ± the 95% interval over seeds (n = seeds), then / the paper's "

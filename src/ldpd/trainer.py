@@ -649,6 +649,15 @@ def evaluate_due(trainers: list[Trainer]) -> None:
             td.set(key, torch.cat([p.get(key) for p in parts], 0))
         return td
 
+    def start_batch(seeds):  # each run's sampled policy gets its own slice's seeds
+        start = 0
+        for (_, a), n in zip(acts, sizes):
+            if getattr(a, "start_batch", None) is not None:
+                a.start_batch(seeds[start:start + n])
+            start += n
+
+    act.start_batch = start_batch
+
     results = run_episode_groups(lead._eval_env(sum(sizes)), act, groups, phase="eval")
     for t, eps in zip(due, results):
         t.recorded += len(eps)

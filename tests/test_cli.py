@@ -86,6 +86,14 @@ def test_resume_continues_metrics(tmp_path):
     assert table[0] == rows(first)[0]  # copied, not recomputed
     assert float(table[-1]["wall_s"]) > float(table[1]["wall_s"])
     assert json.loads((second / "eval.json").read_text())["episodes"] == 2
+    # a run evaluated with argmax actions (every run before the sampled default) does not go
+    # on sampled: one line that says what to add
+    r = cli("ldpd.run", "experiment=smoke", "train.episodes=6", f"resume={first}",
+            "eval.deterministic=true", f"hydra.run.dir={tmp_path}/third", cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "ran with eval.deterministic=False, this run says eval.deterministic=True" in r.stderr
+    assert "add eval.deterministic=false" in r.stderr
+    assert not (tmp_path / "third" / "metrics.csv").exists()
 
 
 def test_resume_bad_path_is_one_clear_line(tmp_path):

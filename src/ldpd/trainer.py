@@ -30,6 +30,7 @@ from torchrl.collectors import Collector
 from torchrl.modules import MaskedCategorical, ProbabilisticActor
 
 from ldpd.config import ExperimentConfigError, env_overrides
+from ldpd.envs.config import run_speed_limit
 from ldpd.environment import (base_env, make_env, make_policy, record_transform,
                               teacher_transform)
 from ldpd.evaluation import run_episode_groups, run_episodes, student_act, summarise
@@ -248,6 +249,7 @@ class Trainer:
         if state["config"]["algo"]["name"] != self.cfg.algo.name:
             raise ValueError(f"resume={path!r} is a {state['config']['algo']['name']} run, "
                              f"not {self.cfg.algo.name}")
+        self._check_same_run(path, state["config"])
         self.algo.load_state_dict(state["algo"])
         self.episode, self.frames = int(state["episode"]), int(state["frames"])
         self.wall_offset = float(state.get("wall_s", 0.0))
@@ -264,6 +266,26 @@ class Trainer:
             keep = [lines[0]] + [l for l in lines[1:] if int(float(l.split(",")[0])) <= self.episode]
             dst.write_text("\n".join(keep) + "\n")
         log.info("resumed from %s at episode %d", path, self.episode)
+
+    def _check_same_run(self, path: str, before: dict) -> None:
+        """Settings a run cannot change halfway (its curve would mix two experiments): a
+        default changed since the checkpoint was written (eval.deterministic in the sixth
+        session, env.speed_limit in the fourth) would otherwise do that silently."""
+        now = OmegaConf.to_container(self.cfg, resolve=True)
+        was = {"eval.deterministic": bool((before.get("eval") or {}).get("deterministic", True)),
+               "env.speed_limit": run_speed_limit(before),
+               "scenario": before.get("scenario"), "density": before.get("density")}
+        is_ = {"eval.deterministic": bool(now["eval"]["deterministic"]),
+               "env.speed_limit": run_speed_limit(now),
+               "scenario": now.get("scenario"), "density": now.get("density")}
+        bad = [k for k in was if was[k] != is_[k]]
+        if bad:
+            fix = " ".join(f"{k}={str(was[k]).lower() if isinstance(was[k], bool) else was[k]}"
+                           for k in bad)
+            raise ValueError(f"resume={path!r} ran with "
+                             + ", ".join(f"{k}={was[k]}" for k in bad) + ", this run says "
+                             + ", ".join(f"{k}={is_[k]}" for k in bad)
+                             + f": add {fix} to go on as it began")
 
     def save(self, name: str) -> None:
         state = {

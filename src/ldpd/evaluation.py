@@ -65,6 +65,9 @@ class SampledAct:
         with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
             out = self.actor(td if td.device == self.device else td.to(self.device))
             logits = out.get(self.keys["logits"])
+            if logits.shape[:-2].numel() != len(self.seeds):
+                raise RuntimeError(f"sampled evaluation: {logits.shape[:-2].numel()} envs but "
+                                   f"{len(self.seeds)} episode seeds (start_batch first)")
             lg = logits.reshape(len(self.seeds), *logits.shape[-2:])
             if self.masked:
                 mask = out.get(self.keys["mask"]).reshape(lg.shape).bool()

@@ -149,6 +149,11 @@ def test_evaluate_checkpoint_on_another_density(runs):
     result = json.loads((out / "eval.json").read_text())
     assert result["density"] == "medium" and result["trained_on"]["density"] == "easy"
     assert result["episodes"] == 3 and result["algo"] == "maa2c"
+    # the report's name of what was trained (its lanes at 20 m/s are a variant), evaluated here
+    # with sampled actions (the default), so not [eval.deterministic=True]
+    method = result["trained_on"]["method"]
+    assert method.startswith("maa2c[") and "env.speed_limit=20.0" in method
+    assert "eval.deterministic" not in method
     bad = cli("ldpd.evaluate", f"checkpoint={tmp}/missing.pt", f"hydra.run.dir={out}2", cwd=tmp)
     assert bad.returncode == 2 and "missing.pt" in bad.stderr and "Traceback" not in bad.stderr
     (tmp / "junk.pt").write_text("not a checkpoint")

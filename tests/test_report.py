@@ -138,6 +138,39 @@ def test_re_evaluation_is_its_own_row_without_a_curve(tmp_path):
     assert "| easy | maa2c[eval.deterministic=True] | 5.00 (n=1) / 67.52 |" in text
 
 
+def _cross(root, name, method, trained, applied, seed, reward, collision):
+    """An ``ldpd.evaluate checkpoint=... density=APPLIED`` directory of a run trained on
+    ``trained`` (its eval.json names the training's method, as evaluate writes it)."""
+    d = root / name
+    d.mkdir(parents=True)
+    (d / "eval.json").write_text(json.dumps({
+        "algo": "ldpd", "scenario": 1, "density": applied, "seed": seed, "reward": reward,
+        "collision_rate": collision, "success_rate": 1 - collision,
+        "trained_on": {"scenario": 1, "density": trained, "seed": seed, "method": method}}))
+
+
+def test_table4_cross_density_cells_per_ldpd_variant(tmp_path):
+    runs = tmp_path / "runs"
+    for s, r in ((0, 50.0), (2000, 60.0), (2021, 70.0)):
+        _cross(runs, f"h2e_{s}", "ldpd", "hard", "easy", s, r, 0.1)
+        _cross(runs, f"h2e_kl_{s}", "ldpd[teaching.extra_steps=kl]", "hard", "easy", s, r + 1, 0.0)
+    _cross(runs, "h2m_kl_0", "ldpd[teaching.extra_steps=kl]", "hard", "medium", 0, 40.0, 0.2)
+    _cross(runs, "maa2c_h2e", "maa2c", "hard", "easy", 0, 99.0, 0.0)  # not LDPD: not in it
+    out = tmp_path / "report"
+    text = report([runs], out).read_text()
+    assert ("| Ours (ldpd) | hard | easy | 60.00 ± 24.84 (n=3) / 62.66 | missing / 46.18 | "
+            "0.10 ± 0.00 (n=3) / 0.02 | missing / 0.13 |") in text
+    assert "| Ours (ldpd) | hard | medium | missing / 51.16 |" in text
+    assert ("| ldpd[teaching.extra_steps=kl] | hard | easy | 61.00 ± 24.84 (n=3) / 62.66 |"
+            in text)
+    assert "| ldpd[teaching.extra_steps=kl] | hard | medium | 40.00 (n=1) / 51.16 |" in text
+    assert "99.00" not in text.split("## Tables IV-V")[1].split("##")[0]
+    rows = list(csv.DictReader((out / "table4.csv").open()))
+    cell = [r for r in rows if r["method"] == "ldpd" and r["trained"] == "hard"
+            and r["applied"] == "easy" and r["scenario"] == "1" and r["metric"] == "reward"][0]
+    assert float(cell["mean"]) == 60.0 and cell["n"] == "3" and float(cell["paper"]) == 62.66
+
+
 def test_report_cli_bad_path_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "ldpd.report", str(tmp_path / "nope"),
                         "--out", str(tmp_path / "o")], capture_output=True, text=True)

@@ -12,6 +12,7 @@ with them, elsewhere (the paper's cross-density table). Writes ``eval.json`` (an
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 import sys
@@ -119,6 +120,16 @@ def _eval_env(cfg: DictConfig, device):
     return build_env(cfg, 1, int(cfg.seed), backend=str(cfg.env.backend), device=device)
 
 
+def _trained_method(trained: dict, deterministic: bool) -> str:
+    """The report's name of the checkpoint's method (``ldpd[teaching.extra_steps=kl]``): its
+    training settings, with this evaluation's action choice."""
+    from ldpd.report import method_name
+
+    cfg = copy.deepcopy(trained)
+    cfg.setdefault("eval", {})["deterministic"] = deterministic
+    return method_name(cfg)
+
+
 def evaluate(cfg: DictConfig, run_dir: str) -> dict:
     if (cfg.checkpoint is None) == (cfg.driver is None):
         raise ValueError("give exactly one of checkpoint=PATH or driver=expert|llm")
@@ -146,7 +157,8 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         extra = {"checkpoint": str(cfg.checkpoint), "trained_on": {
             "scenario": trained["scenario"], "density": trained["density"],
             "speed_limit": run_speed_limit(trained),
-            "episodes": int(state["episode"]), "seed": trained["seed"]}}
+            "episodes": int(state["episode"]), "seed": trained["seed"],
+            "method": _trained_method(trained, bool(cfg.eval.deterministic))}}
     else:
         if cfg.driver not in DRIVERS:
             raise ValueError(f"driver={cfg.driver!r}: allowed values are {', '.join(DRIVERS)}")

@@ -211,6 +211,9 @@ def load_runs(paths) -> list[dict]:
             else:
                 algo = str(result.get("algo"))  # driver_expert, driver_llm, maa2c...
                 run["method"] = algo + (variant_suffix(cfg, algo) if cfg else "")
+                trained = result.get("trained_on")
+                if isinstance(trained, dict) and trained.get("method"):
+                    run["method"] = str(trained["method"])  # a checkpoint: its training's name
             runs.append(run)
             if kind == "train":
                 runs += [_again_run(run, d / n) for n in AGAIN if (d / n).exists()]
@@ -375,24 +378,30 @@ def table3(runs) -> tuple[list[str], list[dict]]:
 
 
 def table4(runs) -> tuple[list[str], list[dict]]:
-    """Cross-density tests: LDPD checkpoints evaluated on another density (ldpd.evaluate)."""
-    lines = ["| Original level | Applied level | Reward Sce-1 | Reward Sce-2 | Collision Sce-1 | "
-             "Collision Sce-2 |", "|---|---|---|---|---|---|"]
+    """Cross-density tests: LDPD checkpoints evaluated on another density (ldpd.evaluate), one
+    group of rows per LDPD variant (the default first)."""
+    lines = ["| Model | Original level | Applied level | Reward Sce-1 | Reward Sce-2 | "
+             "Collision Sce-1 | Collision Sce-2 |", "|---|---|---|---|---|---|---|"]
     rows = []
     cross = [r for r in runs if r["kind"] == "eval" and "trained_on" in r["eval"]
-             and r["method"] == "ldpd"]
-    for (orig, applied), paper in PAPER_T4.items():
-        cells = []
-        for key, idx in (("reward", 0), ("collision_rate", 1)):
-            for s in SCENARIOS:
-                sel = [r for r in cross if r["scenario"] == s and r["density"] == applied
-                       and r["eval"]["trained_on"].get("density") == orig]
-                text, (mean, ci, n) = _cell(sel, key)
-                p = paper[s][idx]
-                cells.append(f"{text} / {p:.2f}")
-                rows.append({"table": 4, "trained": orig, "applied": applied, "scenario": s,
-                             "metric": key, "mean": mean, "ci95": ci, "n": n, "paper": p})
-        lines.append(f"| {orig} | {applied} | " + " | ".join(cells) + " |")
+             and r["method"].split("[")[0] == "ldpd"]
+    methods = sorted({r["method"] for r in cross} | {"ldpd"}, key=lambda m: (m != "ldpd", m))
+    for method in methods:
+        for (orig, applied), paper in PAPER_T4.items():
+            cells = []
+            for key, idx in (("reward", 0), ("collision_rate", 1)):
+                for s in SCENARIOS:
+                    sel = [r for r in cross if r["method"] == method and r["scenario"] == s
+                           and r["density"] == applied
+                           and r["eval"]["trained_on"].get("density") == orig]
+                    text, (mean, ci, n) = _cell(sel, key)
+                    p = paper[s][idx]
+                    cells.append(f"{text} / {p:.2f}")
+                    rows.append({"table": 4, "method": method, "trained": orig,
+                                 "applied": applied, "scenario": s, "metric": key, "mean": mean,
+                                 "ci95": ci, "n": n, "paper": p})
+            label = "Ours (ldpd)" if method == "ldpd" else method
+            lines.append(f"| {label} | {orig} | {applied} | " + " | ".join(cells) + " |")
     return lines, rows
 
 

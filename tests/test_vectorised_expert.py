@@ -336,3 +336,35 @@ def test_multiblock_rollout_is_predict():
             assert np.array_equal(tr.crashed[:, k, :n], ref.crashed)
             assert np.array_equal(tr.present[:, k, :n], ref.present)
             assert not tr.present[:, k, n:].any()
+
+
+def test_teachers_of_a_population_decide_in_one_batch_as_alone():
+    # three runs' teachers (seeds 0, 1, 2: three noise streams), one batch of their envs
+    # (TeacherTransform in a population): each decides and counts as it would alone
+    from ldpd.teacher.vectorised import decide_groups
+
+    states = drive_states(2, "hard", num_envs=6, steps=40, seed=3, explore=0.3)
+    alone = [VectorisedTeacher(seed=k) for k in range(3)]
+    together = [VectorisedTeacher(seed=k) for k in range(3)]
+    corrections = 0
+    for scenes in states:
+        parts = [scenes[0:1], scenes[1:4], scenes[4:6]]  # groups of 1, 3 and 2 envs
+        ref = [t.decide_batch(p) for t, p in zip(alone, parts)]
+        got = decide_groups(together, stack_scenes(scenes), [1, 3, 2]).decisions()
+        flat = [d for r in ref for d in r]
+        for a, b in zip(flat, got):
+            for f in FIELDS:
+                assert np.array_equal(getattr(a, f), getattr(b, f)), f
+            assert a.reasoning == b.reasoning
+        corrections += sum(int(d.corrected.sum()) for d in flat)
+    assert corrections > 0  # the Safety Checker's corrections (and its noise) were exercised
+    for a, b in zip(alone, together):
+        sa, sb = a.stats_dict(), b.stats_dict()
+        assert sa.keys() == sb.keys()
+        for k in sa:
+            if not k.endswith("_s"):
+                assert sa[k] == sb[k], k
+        assert a.checker.rng.random() == b.checker.rng.random()  # the same place in its stream
+    other = VectorisedTeacher({"epsilon": 0.2})
+    with pytest.raises(ValueError, match="settings differ"):
+        decide_groups([alone[0], other], stack_scenes(states[0][:2]), [1, 1])

@@ -117,6 +117,39 @@ def bench_vectorised(scenario: int = 2, density: str = "hard", num_envs: int = 8
     return out
 
 
+def bench_population(K: int = 12, scenario: int = 2, density: str = "hard", num_envs: int = 8,
+                     steps: int = 50, quiet: bool = False) -> dict:
+    """Teacher time per taught episode for K runs' teachers (seeds 0..K-1, same settings):
+    asked one after the other, as each run alone would be, against one batch of all K runs'
+    envs (``decide_groups``, what ``TeacherTransform`` does in a population), on the same
+    states (K expert-driven batches of ``num_envs`` envs)."""
+    from ldpd.teacher.vectorised import decide_groups, stack_scenes
+
+    runs = [drive_states(scenario, density, num_envs, steps, seed=k) for k in range(K)]
+    episodes = K * num_envs * steps / 100.0
+    ts = [VectorisedTeacher(seed=k) for k in range(K)]
+    t0 = time.perf_counter()
+    for step in range(steps):
+        for k in range(K):
+            ts[k].decide_arrays(runs[k][step])
+    separate = time.perf_counter() - t0
+    ts = [VectorisedTeacher(seed=k) for k in range(K)]
+    t0 = time.perf_counter()
+    for step in range(steps):
+        decide_groups(ts, stack_scenes([sc for k in range(K) for sc in runs[k][step]]),
+                      [num_envs] * K)
+    together = time.perf_counter() - t0
+    out = {"K": K, "separate_s_per_episode": separate / episodes,
+           "together_s_per_episode": together / episodes, "ratio": separate / together}
+    if not quiet:
+        print(f"population of {K} LDPD runs, scenario {scenario} {density}, {num_envs} envs each: "
+              f"teacher {out['separate_s_per_episode']:.3f} s/episode asked run by run, "
+              f"{out['together_s_per_episode']:.3f} in one batch ({out['ratio']:.2f}x)")
+    return out
+
+
 @section("teacher")
 def bench_teacher(args) -> None:
     bench_vectorised(steps=max(20, min(100, args.steps // 15)), repeat=1)
+    for K in (3, 12):
+        bench_population(K, steps=max(20, min(50, args.steps // 30)))

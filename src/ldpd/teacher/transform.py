@@ -49,7 +49,7 @@ from torchrl.envs import Transform
 from ldpd.schema import plain
 from ldpd.teacher.expert import PROVIDER as EXPERT_PROVIDER
 from ldpd.teacher.teacher import Teacher
-from ldpd.teacher.vectorised import VectorisedTeacher
+from ldpd.teacher.vectorised import VectorisedTeacher, decide_groups, stack_scenes
 from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ALIVE, N_ACTIONS, TEACHER_ACTION, TEACHER_KEYS,
                         TEACHER_TICKET, TEACHER_VALID)
 
@@ -127,6 +127,7 @@ class TeacherTransform(Transform):
             self._reasoning[i] = None
             for k in flat:
                 flat[k][i] = neutral[k]
+        pending = []
         for g, teacher in enumerate(self.teachers):
             ask = [i for i in envs if self._active[g] and self._group(i) == g]
             if not ask:
@@ -138,9 +139,11 @@ class TeacherTransform(Transform):
                 for i in ask:
                     flat["ticket"][i] = job * n + i
             else:
-                for i, d in zip(ask, teacher.decide_many(scenes)):
-                    self._reasoning[i] = list(d.reasoning)
-                    _write(flat, i, d)
+                pending.append((teacher, ask, scenes))
+        for ask, decisions in _decide_together(pending):
+            for i, d in zip(ask, decisions):
+                self._reasoning[i] = list(d.reasoning)
+                _write(flat, i, d)
         self._last = out
         for k, v in out.items():
             td.set(TEACHER_KEYS[k], v.to(td.device) if td.device is not None else v)
@@ -262,6 +265,35 @@ def _write(flat: dict, i: int, d) -> None:
     flat["probs"][i] = torch.as_tensor(d.probs, dtype=torch.float32)
     flat["valid"][i] = torch.as_tensor(d.valid, dtype=torch.bool)
     flat["corrected"][i] = torch.as_tensor(d.corrected, dtype=torch.bool)
+
+
+def _decide_together(pending):
+    """``(envs, decisions)`` for each ``(teacher, envs, scenes)`` of a step: the vectorised
+    expert teachers of one setting (a population's runs) in one batch (``decide_groups``),
+    every other teacher on its own."""
+    buckets: list[list] = []
+    for item in pending:
+        teacher = item[0]
+        for bucket in buckets:
+            lead = bucket[0][0]
+            if (isinstance(teacher, VectorisedTeacher) and isinstance(lead, VectorisedTeacher)
+                    and lead.same_settings(teacher)):
+                bucket.append(item)
+                break
+        else:
+            buckets.append([item])
+    for bucket in buckets:
+        if len(bucket) == 1:
+            teacher, ask, scenes = bucket[0]
+            yield ask, teacher.decide_many(scenes)
+            continue
+        sizes = [len(scenes) for _, _, scenes in bucket]
+        sb = stack_scenes([sc for _, _, scenes in bucket for sc in scenes])
+        decisions = decide_groups([t for t, _, _ in bucket], sb, sizes).decisions()
+        start = 0
+        for (_, ask, _), size in zip(bucket, sizes):
+            yield ask, decisions[start:start + size]
+            start += size
 
 
 class TeacherExecutor(TensorDictModuleBase):

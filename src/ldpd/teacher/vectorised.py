@@ -626,6 +626,8 @@ class BatchSafetyResult:
     cand_margin: np.ndarray  # float [B, A, 5], NaN: not evaluated
     needed: np.ndarray  # bool [B, A]: the slot was unsafe (its candidates were evaluated)
     n_slots: np.ndarray  # [B]
+    counts: dict = field(default_factory=dict)  # the stats' counters per env ([B] each)
+    seconds: float = 0.0
 
     def result(self, b: int) -> SafetyResult:
         """Env b's result as a ``SafetyResult`` (its own A slots)."""
@@ -728,8 +730,7 @@ class VectorisedSafetyChecker(SafetyChecker):
         min_margin = np.full((B, A), np.nan)
         cand_crash = np.zeros((B, A, N_ACTIONS), dtype=bool)
         cand_margin = np.full((B, A, N_ACTIONS), np.nan)
-        n_roll = int(sel.sum())
-        unsafe_n = unresolved = 0
+        roll_env = sel.astype(np.int64)  # rollouts per env: its base, then its candidates
         envs_run = np.flatnonzero(n_alive > 0)
         if envs_run.size:
             st0 = sb.sim_state() if state is None else state
@@ -774,7 +775,6 @@ class VectorisedSafetyChecker(SafetyChecker):
                 U = sel_u.size
                 u = np.arange(U)
                 ue, ui, ua0 = eb[u], i[u], a0[u]
-                unsafe_n += U
                 needed[ue, ui] = True
                 cand_crash[ue, ui, ua0] = crash[u]
                 cand_margin[ue, ui, ua0] = m[u]
@@ -789,7 +789,7 @@ class VectorisedSafetyChecker(SafetyChecker):
                     J = joint[ue[cu]].copy()
                     J[np.arange(cu.size), ui[cu]] = ca
                     tr = _rollout(st0, ue[cu], J, self.n_step, self.follow_up)
-                    n_roll += cu.size
+                    roll_env += np.bincount(ue[cu], minlength=B)
                     c_b, f_b, m_b, bf_b = _assess(tr, sb.agent_vehicle[ue[cu], ui[cu]], ca, corr, lt,
                                                   self.margin_cap)
                     cand_crash[ue[cu], ui[cu], ca] = c_b
@@ -814,14 +814,25 @@ class VectorisedSafetyChecker(SafetyChecker):
                     _put(base, pos[ue[chg]], tr, best_src[chg])
                 min_margin[ue, ui] = best_m
                 col_after[ue, ui] = ~nocrash
-                unresolved += int((~nocrash).sum())
+        # each slot is checked once and corrected at most once, so the counters add up per env
+        counts = {"calls": sel.astype(np.int64), "checks": n_alive,
+                  "predicted": pred_col.sum(axis=1), "unsafe": needed.sum(axis=1),
+                  "corrections": corrected.sum(axis=1), "unresolved": col_after.sum(axis=1),
+                  "rollouts": roll_env}
+        seconds = time.perf_counter() - t0
         if record:
-            self._record(int(sel.sum()), int(n_alive.sum()), int(pred_col.sum()), unsafe_n,
-                         int(corrected.sum()), unresolved, n_roll, time.perf_counter() - t0)
+            self.record_counts(counts, seconds)
         return BatchSafetyResult(actions=joint, corrected=corrected, priority=pri, min_margin=min_margin,
                                  predicted_collision=pred_col, order=order, collision_after=col_after,
                                  proposed=proposed, cand_crash=cand_crash, cand_margin=cand_margin,
-                                 needed=needed, n_slots=sb.n_slots.copy())
+                                 needed=needed, n_slots=sb.n_slots.copy(), counts=counts,
+                                 seconds=seconds)
+
+    def record_counts(self, counts: dict, seconds: float, envs=slice(None)) -> None:
+        """Adds the per-env counters of a ``check_batch`` (of ``envs`` only) to ``stats``."""
+        c = {k: int(v[envs].sum()) for k, v in counts.items()}
+        self._record(c["calls"], c["checks"], c["predicted"], c["unsafe"], c["corrections"],
+                     c["unresolved"], c["rollouts"], seconds)
 
     def check(self, scene: Scene, actions, record: bool = True) -> SafetyResult:
         """``SafetyChecker.check`` of one scene (a batch of one)."""
@@ -918,71 +929,37 @@ class VectorisedTeacher:
         return f"VectorisedTeacher(safety_check={self.checker is not None})"
 
     def decide_arrays(self, scenes: "Sequence[Scene] | SceneBatch") -> BatchDecision:
-        t0 = time.perf_counter()
         sb = scenes if isinstance(scenes, SceneBatch) else stack_scenes(scenes)
-        B, A = sb.B, sb.A
-        alive = sb.alive
-        mask = sb.action_mask
-        ex = expert_proposals(sb, self.enhancer_cfg, self.expert_cfg)
-        t1 = time.perf_counter()
-        proposed = np.where(alive, ex.action, IDLE)
-        fallback = ex.fallback
-        res = None
-        if self.checker is not None:
-            fb_env = fallback.any(axis=1)
-            ck_env = alive.any(axis=1)
-            if fb_env.any():
-                # the reference draws the safe action's noise, then the check's, env by env
-                n = alive.sum(axis=1)
-                seg = np.where(fb_env, n, 0) + np.where(ck_env, n, 0)
-                z = self.checker.rng.normal(0.0, self.checker.priority_cfg.noise_std, size=int(seg.sum())) \
-                    if self.checker.priority_cfg.noise_std > 0 else np.zeros(int(seg.sum()))
-                noise_safe, noise_chk = np.zeros((B, A)), np.zeros((B, A))
-                off = np.concatenate([[0], np.cumsum(seg)])
-                for b in np.flatnonzero(seg):  # only envs with a fallback split their draws
-                    w = z[off[b]:off[b + 1]]
-                    sl = np.flatnonzero(alive[b])
-                    if fb_env[b]:
-                        noise_safe[b, sl], w = w[:sl.size], w[sl.size:]
-                    if ck_env[b]:
-                        noise_chk[b, sl] = w
-                safe = self.checker.safe_action_batch(sb, envs=np.flatnonzero(fb_env), noise=noise_safe)
-                proposed = np.where(fallback, safe, proposed)
-            else:
-                noise_chk = self.checker.draw_noise(alive, np.flatnonzero(ck_env))
-            if ck_env.any():
-                res = self.checker.check_batch(sb, proposed, envs=np.flatnonzero(ck_env), noise=noise_chk)
-                final = res.actions.copy()
-            else:
-                final = proposed.copy()
-        else:
-            proposed = np.where(fallback, IDLE, proposed)
-            final = proposed.copy()
-        t2 = time.perf_counter()
-        ok = np.take_along_axis(mask, final[:, :, None], axis=2)[:, :, 0]
-        final = np.where(alive & ~ok, IDLE, final)
-        corrected = alive & (final != proposed)
-        action = np.where(alive, final, -1).astype(np.int64)
-        probs = teacher_probs_batch(action, mask, alive, self.epsilon)
-        reasoning = [[""] * int(sb.n_slots[b]) for b in range(B)]
-        for b, i in zip(*np.nonzero(fallback | corrected)):
-            extra = []
-            if fallback[b, i]:
-                extra.append(f"[fallback (unavailable_action): {ACTIONS[proposed[b, i]]}]")
-            if corrected[b, i]:
-                extra.append(f"[Safety Checker: {ACTIONS[proposed[b, i]]} -> {ACTIONS[final[b, i]]}]")
-            reasoning[b][i] = " ".join(extra)
-        c = self.counters
-        c["decisions"] += B
-        c["cav_decisions"] += int(alive.sum())
-        c["fallbacks"] += int(fallback.sum())
-        c["corrections"] += int(corrected.sum())
-        c["planner_s"] += t1 - t0
-        c["safety_s"] += t2 - t1
-        c["decide_s"] += time.perf_counter() - t0
-        return BatchDecision(action=action, probs=probs, valid=alive.copy(), corrected=corrected,
-                             fallback=fallback.copy(), proposed=np.where(alive, proposed, -1).astype(np.int64),
-                             n_slots=sb.n_slots.copy(), reasoning=reasoning, expert=ex, safety=res)
+        return decide_groups([self], sb, [sb.B])
+
+    def same_settings(self, other: "VectorisedTeacher") -> bool:
+        """Whether ``other`` decides as this teacher does (its noise stream aside), so that
+        both can be asked in one batch (:func:`decide_groups`)."""
+        return self.cfg == other.cfg and self.safety == other.safety
+
+    def _noise(self, alive: np.ndarray, fallback: np.ndarray):
+        """This teacher's Safety Checker noise for its envs, drawn as it would alone: the
+        reference draws the safe action's noise, then the check's, env by env."""
+        B, A = alive.shape
+        fb_env, ck_env = fallback.any(axis=1), alive.any(axis=1)
+        noise_safe = np.zeros((B, A))
+        if not fb_env.any():
+            return noise_safe, self.checker.draw_noise(alive, np.flatnonzero(ck_env)), fb_env, ck_env
+        n = alive.sum(axis=1)
+        seg = np.where(fb_env, n, 0) + np.where(ck_env, n, 0)
+        std = self.checker.priority_cfg.noise_std
+        z = self.checker.rng.normal(0.0, std, size=int(seg.sum())) if std > 0 \
+            else np.zeros(int(seg.sum()))
+        noise_chk = np.zeros((B, A))
+        off = np.concatenate([[0], np.cumsum(seg)])
+        for b in np.flatnonzero(seg):  # only envs with a fallback split their draws
+            w = z[off[b]:off[b + 1]]
+            sl = np.flatnonzero(alive[b])
+            if fb_env[b]:
+                noise_safe[b, sl], w = w[:sl.size], w[sl.size:]
+            if ck_env[b]:
+                noise_chk[b, sl] = w
+        return noise_safe, noise_chk, fb_env, ck_env
 
     def decide_batch(self, scenes: "Sequence[Scene] | SceneBatch") -> list[TeacherDecision]:
         """One ``TeacherDecision`` per scene, as ``Teacher.decide`` gives them env after env."""
@@ -1010,6 +987,78 @@ class VectorisedTeacher:
             self.counters[k] = 0.0 if isinstance(self.counters[k], float) else 0
         if self.checker is not None:
             self.checker.reset_stats()
+
+
+def decide_groups(teachers: "Sequence[VectorisedTeacher]", sb: SceneBatch,
+                  sizes: Sequence[int]) -> BatchDecision:
+    """One decision for the envs of several teachers with the same settings (a population's
+    runs, ``TeacherTransform``): teacher g decides for the next ``sizes[g]`` envs of ``sb``.
+    Every env is decided on its own (the expert and the Safety Checker's rollouts never mix
+    envs), each teacher's noise is drawn from its own stream and its counters get its own
+    envs' counts, so each teacher ends as if asked alone; one batch pays the physics' fixed
+    cost per frame once instead of once per teacher."""
+    t0 = time.perf_counter()
+    lead = teachers[0]
+    if any(not lead.same_settings(t) for t in teachers[1:]):
+        raise ValueError("decide_groups: the teachers' settings differ; ask them one by one")
+    bounds = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+    if int(bounds[-1]) != sb.B:
+        raise ValueError(f"decide_groups: sizes {list(sizes)} do not add up to {sb.B} envs")
+    parts = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+    B, A = sb.B, sb.A
+    alive = sb.alive
+    mask = sb.action_mask
+    ex = expert_proposals(sb, lead.enhancer_cfg, lead.expert_cfg)
+    t1 = time.perf_counter()
+    proposed = np.where(alive, ex.action, IDLE)
+    fallback = ex.fallback
+    res = None
+    if lead.checker is not None:
+        drawn = [t._noise(alive[p], fallback[p]) for t, p in zip(teachers, parts)]
+        noise_safe, noise_chk, fb_env, ck_env = (np.concatenate([d[k] for d in drawn])
+                                                 for k in range(4))
+        if fb_env.any():
+            safe = lead.checker.safe_action_batch(sb, envs=np.flatnonzero(fb_env), noise=noise_safe)
+            proposed = np.where(fallback, safe, proposed)
+        if ck_env.any():
+            res = lead.checker.check_batch(sb, proposed, envs=np.flatnonzero(ck_env),
+                                           noise=noise_chk, record=False)
+            for t, p in zip(teachers, parts):
+                t.checker.record_counts(res.counts, res.seconds * (p.stop - p.start) / B, p)
+            final = res.actions.copy()
+        else:
+            final = proposed.copy()
+    else:
+        proposed = np.where(fallback, IDLE, proposed)
+        final = proposed.copy()
+    t2 = time.perf_counter()
+    ok = np.take_along_axis(mask, final[:, :, None], axis=2)[:, :, 0]
+    final = np.where(alive & ~ok, IDLE, final)
+    corrected = alive & (final != proposed)
+    action = np.where(alive, final, -1).astype(np.int64)
+    probs = teacher_probs_batch(action, mask, alive, lead.epsilon)
+    reasoning = [[""] * int(sb.n_slots[b]) for b in range(B)]
+    for b, i in zip(*np.nonzero(fallback | corrected)):
+        extra = []
+        if fallback[b, i]:
+            extra.append(f"[fallback (unavailable_action): {ACTIONS[proposed[b, i]]}]")
+        if corrected[b, i]:
+            extra.append(f"[Safety Checker: {ACTIONS[proposed[b, i]]} -> {ACTIONS[final[b, i]]}]")
+        reasoning[b][i] = " ".join(extra)
+    t3 = time.perf_counter()
+    for t, p in zip(teachers, parts):  # each teacher's counters: its envs, its share of time
+        share = (p.stop - p.start) / B
+        c = t.counters
+        c["decisions"] += p.stop - p.start
+        c["cav_decisions"] += int(alive[p].sum())
+        c["fallbacks"] += int(fallback[p].sum())
+        c["corrections"] += int(corrected[p].sum())
+        c["planner_s"] += (t1 - t0) * share
+        c["safety_s"] += (t2 - t1) * share
+        c["decide_s"] += (t3 - t0) * share
+    return BatchDecision(action=action, probs=probs, valid=alive.copy(), corrected=corrected,
+                         fallback=fallback.copy(), proposed=np.where(alive, proposed, -1).astype(np.int64),
+                         n_slots=sb.n_slots.copy(), reasoning=reasoning, expert=ex, safety=res)
 
 
 def decide_batch(scenes: "Sequence[Scene] | SceneBatch", cfg: Any = None, safety: Any = None,

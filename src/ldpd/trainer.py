@@ -218,6 +218,7 @@ class Trainer:
         self.episode = 0
         self.frames = 0
         self.wall_offset = 0.0
+        self.resumed_at = 0  # the episode this process began at (0, or a checkpoint's)
         self.best_reward = -math.inf
         self.recent: list[dict] = []
         self.recorded = 0  # evaluation episodes written to MCAP so far (their file numbers)
@@ -252,6 +253,7 @@ class Trainer:
         self._check_same_run(path, state["config"])
         self.algo.load_state_dict(state["algo"])
         self.episode, self.frames = int(state["episode"]), int(state["frames"])
+        self.resumed_at = self.episode
         self.wall_offset = float(state.get("wall_s", 0.0))
         self.best_reward = float(state.get("best_reward", -math.inf))
         self.recorded = int(state.get("recorded", 0))
@@ -475,7 +477,9 @@ class Trainer:
         the time the teaching phase still needs at this rate."""
         st = self._teacher_stats()
         taught = max(min(self.episode, int(self.cfg.teaching.episodes)), 1)
-        per_ep = st.get("teacher/decide_s", 0.0) / taught
+        # the teacher's counters start with this process (a resumed run's at its checkpoint)
+        since = max(min(self.episode, int(self.cfg.teaching.episodes)) - self.resumed_at, 1)
+        per_ep = st.get("teacher/decide_s", 0.0) / since
         left = max(int(self.cfg.teaching.episodes) - self.episode, 0)
         wall = self.wall_s()
         eta = wall / taught * left

@@ -1,0 +1,3 @@
+- checkpoint=results/paper_s1_hard/ldpd_extra_steps_kl_seed2021_population
+- density=easy
+- record.enabled=false

@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=hard
+- seed=2000
+- teaching.extra_steps=kl
+- eval.deterministic=True
+- train.progress=log

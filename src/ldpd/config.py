@@ -95,9 +95,9 @@ class EvalConfig:
     seeds: list = field(default_factory=lambda: list(range(0, 600, 20)))
     # false: actions sampled from the policy, as the lineage evaluates (MARL_CAVs' `action()`
     # draws with np.random.choice) and so the paper's numbers. The same final checkpoints,
-    # scored both ways on the 30 final seeds, gained +11 to +53 reward sampled on every group
-    # of results/README.md (success 84-96% against 49-84%): the argmax policy gets stuck
-    # where a sampled one does not. true: argmax actions (every run before this default).
+    # scored both ways on the 30 final seeds, scored +3 to +62 higher sampled on 5 of 7
+    # groups of results/README.md, where the argmax policy gets stuck; -1.0 and -3.3 on the
+    # other 2 (LDPD s1 easy and hard). true: argmax actions (every run before this default).
     deterministic: bool = False
     interval_seed_offset: int = 100000  # evaluation during training uses other seeds
     backend: Optional[str] = None  # highway | batched; None: the run's env.backend

@@ -273,13 +273,12 @@ class Trainer:
         """Settings a run cannot change halfway (its curve would mix two experiments): a
         default changed since the checkpoint was written (eval.deterministic in the sixth
         session, env.speed_limit in the fourth) would otherwise do that silently."""
-        now = OmegaConf.to_container(self.cfg, resolve=True)
-        was = {"eval.deterministic": bool((before.get("eval") or {}).get("deterministic", True)),
-               "env.speed_limit": run_speed_limit(before),
-               "scenario": before.get("scenario"), "density": before.get("density")}
-        is_ = {"eval.deterministic": bool(now["eval"]["deterministic"]),
-               "env.speed_limit": run_speed_limit(now),
-               "scenario": now.get("scenario"), "density": now.get("density")}
+        def fixed(c: dict) -> dict:  # configs without eval.deterministic evaluated argmax
+            return {"eval.deterministic": bool((c.get("eval") or {}).get("deterministic", True)),
+                    "env.speed_limit": run_speed_limit(c),
+                    "scenario": c.get("scenario"), "density": c.get("density")}
+
+        was, is_ = fixed(before), fixed(OmegaConf.to_container(self.cfg, resolve=True))
         bad = [k for k in was if was[k] != is_[k]]
         if bad:
             fix = " ".join(f"{k}={str(was[k]).lower() if isinstance(was[k], bool) else was[k]}"

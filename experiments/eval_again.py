@@ -1,15 +1,23 @@
-"""Evaluation noise (issue 13): each run's final checkpoint evaluated again on the 30 final seeds
-with the other action choice: sampled actions (`eval.deterministic=false`, the lineage's
-evaluation and today's default) for a run whose eval.json took argmax ones, argmax for a
-sampled one. Writes eval_sampled.json or eval_argmax.json beside the run's eval.json (ldpd.report
-reads either as a row of its own) and prints a Markdown table, argmax next to sampled.
-Usage: python3 experiments/eval_again.py RUN_DIR...  (from the repository root; reruns skip
-the runs that have been evaluated again)"""
+"""Each run's final checkpoint evaluated again on the 30 final seeds, beside its eval.json, as a
+row of its own in ldpd.report.
+
+- Without ``--set`` (evaluation noise, issue 13): with the other action choice, sampled actions
+  (``eval.deterministic=false``, the lineage's evaluation and today's default) for a run whose
+  eval.json took argmax ones, argmax for a sampled one: writes eval_sampled.json or
+  eval_argmax.json and prints argmax next to sampled.
+- ``--set KEY=VALUE`` (one ldpd.evaluate override, e.g. ``env.remove_exited=false``: the lineage's
+  episode, whose CAVs drive on past the road's end): today's defaults (sampled actions) with that
+  setting: writes eval_again_<key>_<value>.json and prints the run's sampled evaluation (its
+  eval.json or eval_sampled.json, made first where missing) next to these.
+
+Usage: python3 experiments/eval_again.py [--set KEY=VALUE] RUN_DIR...  (from the repository
+root; reruns skip the runs that have been evaluated again)"""
+import argparse
 import json
 import os
+import re
 import statistics as st
 import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
@@ -28,38 +36,56 @@ def argmax_run(run: Path) -> bool:
     raise FileNotFoundError(f"{run}: no .hydra/config.yaml (not a run directory)")
 
 
-def again(run: Path, deterministic: bool) -> dict:
-    out = run / ("eval_argmax.json" if deterministic else "eval_sampled.json")
+def again(run: Path, out: Path, overrides: list[str]) -> dict:
+    """ldpd.evaluate of the run's checkpoint with ``overrides``, kept in ``out``."""
     if not out.exists():
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run([".venv/bin/python", "-m", "ldpd.evaluate", f"checkpoint={run}",
-                            f"eval.deterministic={str(deterministic).lower()}",
-                            "record.enabled=false", f"hydra.run.dir={tmp}"], check=True, env=ENV,
-                           stdout=subprocess.DEVNULL)
+                            *overrides, "record.enabled=false", f"hydra.run.dir={tmp}"],
+                           check=True, env=ENV, stdout=subprocess.DEVNULL)
             out.write_text((Path(tmp) / "eval.json").read_text())
     return json.loads(out.read_text())
 
 
-def main(runs: list[str]) -> None:
+def _cells(vals: list[float], fmt: str = "{:.1f}") -> str:
+    return f"{fmt.format(st.mean(vals))} ({' / '.join(fmt.format(v) for v in vals)})"
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--set", dest="setting", metavar="KEY=VALUE",
+                    help="one ldpd.evaluate override, e.g. env.remove_exited=false")
+    ap.add_argument("runs", nargs="+", type=Path)
+    a = ap.parse_args(argv)
+    if a.setting is not None and not re.fullmatch(r"[A-Za-z_][\w.]*=[\w.\-]+", a.setting):
+        ap.error(f"--set {a.setting!r}: expected KEY=VALUE, e.g. env.remove_exited=false")
     groups: dict[str, list] = {}
-    for r in map(Path, runs):
+    for r in a.runs:
         name = r.name.rsplit("_seed", 1)[0]
         own = json.loads((r / "eval.json").read_text())
         was_argmax = argmax_run(r)
-        other = again(r, not was_argmax)
+        if a.setting is not None:
+            key, value = a.setting.split("=", 1)
+            out = r / f"eval_again_{key.split('.')[-1]}_{value.lower()}.json"
+            sampled = again(r, r / "eval_sampled.json", ["eval.deterministic=false"]) \
+                if was_argmax else own
+            groups.setdefault(name, []).append((sampled, again(r, out, [a.setting])))
+            continue
+        flip = not was_argmax
+        other = again(r, r / ("eval_argmax.json" if flip else "eval_sampled.json"),
+                      [f"eval.deterministic={str(flip).lower()}"])
         groups.setdefault(name, []).append((own, other) if was_argmax else (other, own))
-    print("| runs | argmax reward, per seed | sampled reward, per seed | "
-          "argmax / sampled success |")
-    print("|---|---|---|---|")
+    left, right = ("sampled", a.setting) if a.setting else ("argmax", "sampled")
+    print(f"| runs | {left}: reward, per seed | {right}: reward, per seed | "
+          f"success ({left} / {right}) | m/s ({left} / {right}) |")
+    print("|---|---|---|---|---|")
     for name, pairs in groups.items():
-        a = [p[0]["reward"] for p in pairs]
-        s = [p[1]["reward"] for p in pairs]
-        sa = st.mean(p[0]["success_rate"] for p in pairs)
-        ss = st.mean(p[1]["success_rate"] for p in pairs)
-        print(f"| {name} | {st.mean(a):.1f} ({' / '.join(f'{v:.1f}' for v in a)}) | "
-              f"{st.mean(s):.1f} ({' / '.join(f'{v:.1f}' for v in s)}) | "
-              f"{100 * sa:.0f}% / {100 * ss:.0f}% |")
+        a_, b_ = [p[0] for p in pairs], [p[1] for p in pairs]
+        print(f"| {name} | {_cells([e['reward'] for e in a_])} | {_cells([e['reward'] for e in b_])} | "
+              f"{100 * st.mean(e['success_rate'] for e in a_):.0f}% / "
+              f"{100 * st.mean(e['success_rate'] for e in b_):.0f}% | "
+              f"{st.mean(e['avg_speed'] for e in a_):.1f} / {st.mean(e['avg_speed'] for e in b_):.1f} |")
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    main()

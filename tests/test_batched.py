@@ -14,6 +14,7 @@ from ldpd.envs.merge import MergeEnv
 from ldpd.sim import SimState
 from ldpd.sim import physics as P
 from ldpd.sim.batched import BatchedMergeEnv, episode_seed
+from ldpd.vocab import FASTER
 
 POS_TOL, SPEED_TOL = 1e-3, 1e-3
 CASES = [(s, d) for s in (1, 2) for d in ("easy", "medium", "hard")]
@@ -320,3 +321,36 @@ def test_shared_definitions_on_both_backends():
     assert r[1] == 0.0 and r[0] == reward_terms(
         crashed=False, speed=20.0, headway=12.0, on_merge_lane=True, x=400.0,
         merge_end=spec.merge_end, merge_length=spec.merge_end - spec.merge_start)["total"]
+
+
+@pytest.mark.parametrize("remove_exited", [True, False])
+def test_the_road_end_on_both_backends(remove_exited):
+    """A lone CAV speeding up (FASTER) reaches the road's end (x 520) before the horizon. Vehicles
+    that leave (remove_exited=True): both backends end the episode when it leaves. The lineage's
+    episode (False): it drives on to step 100, and each step past the end earns exactly the
+    speed term, 1.0 at 30 m/s (no leader, no merge lane); both backends give the same metrics."""
+    cfg = {"scenario": 1, "cav_range": [1, 1], "hv_range": [0, 0],
+           "remove_exited": remove_exited}
+    be = BatchedMergeEnv(cfg, num_envs=1, seed=5)
+    env = MergeEnv(cfg)
+    env.reset(seed=int(be.last_seed[0]))
+    past_end = []
+    for step in range(1, 101):
+        out = be.step_arrays(np.array([[FASTER]]))
+        _, r, term, trunc, info = env.step(np.array([FASTER]))
+        assert bool(out["done"][0]) == (term or trunc)
+        # info's rewards are float32
+        assert float(out["rewards"][0, 0]) == pytest.approx(float(info["agent_rewards"][0]),
+                                                            abs=1e-6)
+        if env.cavs[0].position[0] > 520 and not remove_exited:
+            past_end.append(float(info["agent_rewards"][0]))
+        if term or trunc:
+            break
+    for k in ("reward", "avg_speed", "steps", "success"):
+        assert float(out["episode"][k][0]) == pytest.approx(float(info[k]), abs=1e-6)
+    assert info["success"] and not info["collision"]
+    if remove_exited:
+        assert info["all_exited"] and step == info["steps"] < 100
+    else:
+        assert not info["all_exited"] and step == info["steps"] == 100
+        assert len(past_end) >= 5 and past_end[-5:] == [1.0] * 5

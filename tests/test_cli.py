@@ -39,9 +39,10 @@ def rows(run_dir: Path) -> list[dict]:
 
 
 # highway-env itself (the pinned numbers below were made on it; the default is batched), its
-# 20 m/s lanes (the pins predate env.speed_limit=30) and argmax evaluations (they predate the
-# sampled default)
-HIGHWAY = ("env.backend=highway", "env.speed_limit=20", "eval.deterministic=true")
+# 20 m/s lanes (the pins predate env.speed_limit=30), argmax evaluations (they predate the
+# sampled default) and vehicles that leave at the road's end (they predate the lineage's end)
+OLD_DEFAULTS = ("env.speed_limit=20", "eval.deterministic=true", "env.remove_exited=true")
+HIGHWAY = ("env.backend=highway", *OLD_DEFAULTS)
 
 
 @pytest.fixture(scope="module")
@@ -94,6 +95,13 @@ def test_resume_continues_metrics(tmp_path):
     assert "ran with eval.deterministic=False, this run says eval.deterministic=True" in r.stderr
     assert "add eval.deterministic=false" in r.stderr
     assert not (tmp_path / "third" / "metrics.csv").exists()
+    # nor does a run whose vehicles left at the road's end (every run before the seventh
+    # session) go on in the lineage's episode, or the other way round
+    r = cli("ldpd.run", "experiment=smoke", "train.episodes=6", f"resume={first}",
+            "env.remove_exited=true", f"hydra.run.dir={tmp_path}/fourth", cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "ran with env.remove_exited=False, this run says env.remove_exited=True" in r.stderr
+    assert "add env.remove_exited=false" in r.stderr
 
 
 def test_resume_bad_path_is_one_clear_line(tmp_path):
@@ -217,6 +225,27 @@ def test_ldpd_with_an_llm_teacher_over_http(tmp_path, fake_llm):
     assert (tmp_path / "cache").exists() and any((tmp_path / "cache").rglob("*.json"))
 
 
+def test_checkpoint_in_the_lineages_episode_on_both_backends(runs):
+    """env.remove_exited=false: the CAVs drive on past the road's end until the horizon (the
+    lineage's episode), the same on both backends, and named apart from its training's."""
+    tmp, dirs = runs
+    results = {}
+    for backend in ("highway", "batched"):
+        out = tmp / f"lineage_end_{backend}"
+        r = cli("ldpd.evaluate", f"checkpoint={dirs['maa2c']}", f"env.backend={backend}",
+                "env.remove_exited=false", "eval.seeds=[0,20]", "record.enabled=false",
+                f"hydra.run.dir={out}", cwd=tmp)
+        assert r.returncode == 0, r.stderr[-3000:]
+        results[backend] = json.loads((out / "eval.json").read_text())
+    h, b = results["highway"], results["batched"]
+    assert h["remove_exited"] is b["remove_exited"] is False
+    assert h["trained_on"]["remove_exited"] is True
+    assert h["trained_on"]["method"].endswith(" (evaluated with env.remove_exited=False)")
+    assert b["success_rate"] == h["success_rate"] and b["collision_rate"] == h["collision_rate"]
+    assert b["reward"] == pytest.approx(h["reward"], rel=1e-12)
+    assert b["avg_speed"] == pytest.approx(h["avg_speed"], rel=1e-12)
+
+
 @pytest.mark.parametrize("deterministic", ["true", "false"])
 def test_checkpoint_scores_the_same_on_both_backends(runs, deterministic):
     # argmax, and sampled (the default): a seed's draws depend on its seed and step only
@@ -232,8 +261,10 @@ def test_checkpoint_scores_the_same_on_both_backends(runs, deterministic):
     h, b = results["highway"], results["batched"]
     assert b["backend"] == "batched" and b["episodes"] == h["episodes"] == 4
     assert h["deterministic"] is b["deterministic"] is (deterministic == "true")
-    # among the HVs it was trained with (env.speed_limit=20), not today's default 30
+    # among the HVs it was trained with (env.speed_limit=20), not today's default 30, and with
+    # its episode's end (vehicles leave at the road's end), not today's lineage end
     assert h["trained_on"]["speed_limit"] == b["trained_on"]["speed_limit"] == 20.0
+    assert h["trained_on"]["remove_exited"] is h["remove_exited"] is b["remove_exited"] is True
     # both from the envs' float64 arrays (episode_end): equal but for summation order
     assert b["success_rate"] == h["success_rate"] and b["collision_rate"] == h["collision_rate"]
     assert b["reward"] == pytest.approx(h["reward"], rel=1e-12)
@@ -296,8 +327,7 @@ def test_ldpd_batched_smoke_run_matches_pinned(tmp_path):
     # pinned when evaluations ran on highway-env (batched evaluation agrees to ~1e-16: below)
     # and one update per batch (the default again since the schedule study)
     assert_matches_pinned(train(tmp_path, "ldpd", *args, "eval.backend=highway",
-                                "train.update_schedule=batch", "env.speed_limit=20",
-                                "eval.deterministic=true"),
+                                "train.update_schedule=batch", *OLD_DEFAULTS),
                           "ldpd_batched2_s2m")
 
 

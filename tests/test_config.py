@@ -253,6 +253,31 @@ def test_default_env_has_the_lineages_hv_speeds(hydra_conf):
         check(cfg_of("env.speed_limit=-5"))
 
 
+def test_the_episode_end_is_the_lineages_and_reaches_the_env(hydra_conf):
+    """env.remove_exited=false by default (MARL_CAVs never removed a vehicle: its episodes run
+    to the horizon unless a CAV crashes); the command's env.overrides agree or are refused."""
+    cfg = cfg_of()
+    assert cfg.env.remove_exited is False and C.env_overrides(cfg)["remove_exited"] is False
+    assert C.env_overrides(cfg_of("env.remove_exited=true"))["remove_exited"] is True
+    check(cfg_of("+env.overrides.remove_exited=false"))
+    with pytest.raises(ExperimentConfigError,
+                       match=r"env.overrides.remove_exited=True disagrees with "
+                             r"env.remove_exited=False: set env.remove_exited=true instead"):
+        check(cfg_of("+env.overrides.remove_exited=true"))
+
+
+def test_the_episode_end_a_run_ran_with():
+    """A config from before env.remove_exited ran with env.overrides.remove_exited or the env's
+    own default: vehicles left at the road's end."""
+    from ldpd.envs.config import run_env_value
+
+    assert run_env_value({"env": {"remove_exited": False}}, "remove_exited") is False
+    assert run_env_value({"env": {"overrides": {"remove_exited": False}}}, "remove_exited") is False
+    assert run_env_value({"env": {"num_envs": 8}}, "remove_exited") is True
+    with pytest.raises(KeyError, match="run-level env keys are speed_limit, remove_exited"):
+        run_env_value({}, "duration")
+
+
 def test_the_speed_limit_a_run_ran_with():
     """What ldpd.evaluate gives a checkpoint and ldpd.report a run directory: env.speed_limit,
     or for a config from before that key, env.overrides.speed_limit or highway-env's 20."""

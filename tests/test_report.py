@@ -16,7 +16,7 @@ def _run(root, name, method, seed, reward, success, scenario=1, density="easy", 
     d = root / name
     d.mkdir(parents=True)
     cfg = {"algo": {"name": method}, "scenario": scenario, "density": density, "seed": seed,
-           "env": {"num_envs": 8, "speed_limit": 30.0}, "train": {"update_schedule": "batch"},
+           "env": {"num_envs": 8, "speed_limit": 30.0, "remove_exited": False}, "train": {"update_schedule": "batch"},
            "teaching": {"execute": "teacher"}, **cfg_extra}
     (d / "config.yaml").write_text(yaml.safe_dump(cfg))
     (d / "eval.json").write_text(json.dumps({
@@ -44,16 +44,17 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     _run(tmp_path / "runs", "ldpd_student", "ldpd", 0, 99.0, 1.0,
          teaching={"execute": "student"})
     _run(tmp_path / "runs", "zz_maa2c_0_again", "maa2c", 0, 1000.0, 0.0)  # a repeat of seed 0
-    # another env (HVs held to 20 m/s: a config from before env.speed_limit, which had
-    # highway-env's lane limit) is another row, never pooled with the default's
+    # another env (HVs held to 20 m/s and vehicles leaving at the road's end: a config from
+    # before env.speed_limit and env.remove_exited, which had the env's own defaults) is another
+    # row, never pooled with the default's
     _run(tmp_path / "runs", "maa2c_limit20", "maa2c", 0, 55.0, 1.0, env={"num_envs": 8})
-    # ... but such a config with env.overrides.speed_limit=30 ran in today's default env:
+    # ... but such a config with env.overrides of today's defaults ran in today's default env:
     # the same method, so its seed 0 is a repeat
     _run(tmp_path / "runs", "maa2c_lineage_0", "maa2c", 0, 77.0, 1.0,
-         env={"num_envs": 8, "overrides": {"speed_limit": 30}})
+         env={"num_envs": 8, "overrides": {"speed_limit": 30, "remove_exited": False}})
     # one env: the paper's own schedule, whatever train.update_schedule says, a row of its own
     _run(tmp_path / "runs", "maa2c_one_env", "maa2c", 0, 44.0, 1.0,
-         env={"num_envs": 1, "speed_limit": 30.0},
+         env={"num_envs": 1, "speed_limit": 30.0, "remove_exited": False},
          train={"update_schedule": "episode", "episodes": 20000})
     # a shorter budget next to the paper's: its own row, not a repeat of seed 0
     _run(tmp_path / "runs", "maa2c_quarter", "maa2c", 0, 33.0, 1.0,
@@ -75,7 +76,8 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     (fast / "eval.json").write_text(json.dumps({"algo": "driver_expert", "scenario": 1,
                                                 "density": "easy", "seed": 0, "reward": 62.0,
                                                 "success_rate": 0.5, "collision_rate": 0.0}))
-    (fast / "config.yaml").write_text(yaml.safe_dump({"env": {"overrides": {"speed_limit": 30}},
+    (fast / "config.yaml").write_text(yaml.safe_dump({"env": {"overrides": {
+                                                          "speed_limit": 30, "remove_exited": False}},
                                                       "teacher": {"expert": {"time_gap": 0.6}}}))
     out = tmp_path / "report"
     path = report([tmp_path / "runs"], out)
@@ -86,7 +88,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert "2 repeats of a run (not counted)" in text
     assert "| easy | Ours (ldpd) | 70.00 ± 24.84 (n=3) / 80.44 |" in text
     assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in text  # a variant row
-    assert "maa2c[env.speed_limit=20.0] | 55.00 (n=1) / 67.52" in text
+    assert "maa2c[env.speed_limit=20.0,env.remove_exited=True] | 55.00 (n=1) / 67.52" in text
     assert "maa2c[env.num_envs=1] | 44.00 (n=1) / 67.52" in text
     assert "maa2c[train.episodes=5000] | 33.00 (n=1) / 67.52" in text
     assert ("maa2c[algo.reward_type=global,algo.action_masking=False] | 66.00 (n=1) / 67.52"
@@ -124,7 +126,7 @@ def test_re_evaluation_is_its_own_row_without_a_curve(tmp_path):
     assert "ldpd[eval.deterministic=True] | 20.00 ± 24.84 (n=3) / 80.44" in text
     assert "0 repeats of a run" in text
     # early exploration comes from the interval evaluations, which were not redone
-    assert "3 run directories: 3 training runs (3 of them evaluated again" in text
+    assert "3 run directories: 3 training runs (3 evaluations again" in text
     assert ("| 1 | easy | ldpd[eval.deterministic=True] | -15.00 ± 12.42 (n=3) | "
             "20.00 ± 24.84 (n=3) |") in text
     assert "| 1 | easy | ldpd | missing | 80.00 ± 24.84 (n=3) |" in text
@@ -175,3 +177,22 @@ def test_report_cli_bad_path_is_one_line(tmp_path):
     r = subprocess.run([sys.executable, "-m", "ldpd.report", str(tmp_path / "nope"),
                         "--out", str(tmp_path / "o")], capture_output=True, text=True)
     assert r.returncode == 2 and "nope" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_a_checkpoint_in_the_lineages_episode_is_named_apart(tmp_path):
+    # experiments/eval_again.py --set env.remove_exited=false: runs whose vehicles left at the
+    # road's end (configs from before env.remove_exited), scored again in the lineage's episode:
+    # a row of its own, next to neither the run's own row nor a run trained in that episode
+    for s, r in ((0, 50.0), (2000, 52.0), (2021, 54.0)):
+        d = _run(tmp_path / "runs", f"maa2c_{s}", "maa2c", s, r, 0.9, env={"num_envs": 8,
+                                                                          "speed_limit": 30.0})
+        (d / "eval_again_remove_exited_false.json").write_text(json.dumps({
+            "algo": "maa2c", "scenario": 1, "density": "easy", "seed": s, "deterministic": False,
+            "remove_exited": False, "reward": r + 6, "collision_rate": 0.0, "success_rate": 1.0,
+            "avg_speed": 23.0, "avg_pet": 2.0}))
+    _run(tmp_path / "runs", "maa2c_lineage_end_0", "maa2c", 0, 70.0, 1.0)
+    text = report([tmp_path / "runs"], tmp_path / "report").read_text()
+    assert "| easy | maa2c[env.remove_exited=True] | 52.00 ± 4.97 (n=3) / 67.52 |" in text
+    assert ("| easy | maa2c[env.remove_exited=True] (evaluated with env.remove_exited=False) | "
+            "58.00 ± 4.97 (n=3) / 67.52 |") in text
+    assert "| easy | maa2c | 70.00 (n=1) / 67.52 |" in text

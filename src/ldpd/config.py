@@ -29,7 +29,7 @@ from typing import Any, Optional
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from ldpd.envs.config import validate_config
+from ldpd.envs.config import RUN_ENV_KEYS, validate_config
 from ldpd.schema import ExperimentConfigError, nested_config, plain  # noqa: F401  (re-exported)
 from ldpd.students.config import (ALGORITHMS, AlgoConfig, KFACConfig, LDPDConfig,  # noqa: F401
                                   MAA2CConfig, MAACKTRConfig, MAPPOConfig, REWARD_TYPES,
@@ -70,6 +70,12 @@ class EnvConfig:
     # gives the lineage's HVs; 20 (highway-env's lane default, and ours before) holds them to
     # 20 m/s, where no CAV behind one reaches the paper's 27-28 m/s (docs/env.md).
     speed_limit: float = 30.0
+    # Whether a vehicle past the road's end (x 520) leaves it. The lineage's env (MARL_CAVs'
+    # merge_env_v1) never removed one: an episode runs its 100 steps unless a CAV crashes, and
+    # CAVs that passed the end drive on, earning the speed reward, in the reward and the average
+    # speed. So false is the lineage's episode, where the paper's figures come from; true (ours
+    # before the seventh session) ends a CAV's episode at the end of the road (docs/env.md).
+    remove_exited: bool = False
     overrides: dict = field(default_factory=dict)  # any ldpd/merge-v0 config key
 
 
@@ -289,13 +295,15 @@ def _check_nested(node: Any, cls: type, path: str) -> None:
 
 def env_overrides(cfg: Any) -> dict:
     over = OmegaConf.to_container(cfg.env.overrides, resolve=True) if cfg.env.overrides else {}
-    limit = cfg.env.speed_limit
-    if "speed_limit" in over and over["speed_limit"] != limit:
-        # two places for one number: say which one counts rather than pick one silently
-        raise ExperimentConfigError(
-            f"env.overrides.speed_limit={over['speed_limit']} disagrees with "
-            f"env.speed_limit={limit}: set env.speed_limit={over['speed_limit']} instead")
-    return {"scenario": cfg.scenario, "density": cfg.density, "speed_limit": limit, **over}
+    own = {k: cfg.env[k] for k in RUN_ENV_KEYS}
+    for k, v in own.items():
+        if k in over and over[k] != v:
+            # two places for one value: say which one counts rather than pick one silently
+            raise ExperimentConfigError(
+                f"env.overrides.{k}={over[k]} disagrees with env.{k}={v}: set "
+                f"env.{k}={str(over[k]).lower() if isinstance(over[k], bool) else over[k]} "
+                "instead")
+    return {"scenario": cfg.scenario, "density": cfg.density, **own, **over}
 
 
 def compose_config(overrides: list[str]):

@@ -25,10 +25,11 @@ import torch  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
 from omegaconf import DictConfig, OmegaConf  # noqa: E402
 
-from ldpd.config import ExperimentConfigError, algo_config, check, conf_dir, register  # noqa: E402
+from ldpd.config import (ExperimentConfigError, algo_config, check, conf_dir, env_overrides,  # noqa: E402
+                         register)
 from ldpd.dilu import DiLuConfig, DiLuDriver  # noqa: E402
 from ldpd.schema import nested_config  # noqa: E402
-from ldpd.envs.config import ConfigError, run_speed_limit  # noqa: E402
+from ldpd.envs.config import RUN_ENV_KEYS, ConfigError, run_env_value  # noqa: E402
 from ldpd.evaluation import run_episodes, student_act, summarise  # noqa: E402
 from ldpd.record import RunRecorder  # noqa: E402
 from ldpd.teacher.llm import LLMSetupError  # noqa: E402
@@ -120,14 +121,15 @@ def _eval_env(cfg: DictConfig, device):
     return build_env(cfg, 1, int(cfg.seed), backend=str(cfg.env.backend), device=device)
 
 
-def _trained_method(trained: dict, deterministic: bool) -> str:
+def _trained_method(trained: dict, deterministic: bool, remove_exited: bool) -> str:
     """The report's name of the checkpoint's method (``ldpd[teaching.extra_steps=kl]``): its
-    training settings, with this evaluation's action choice."""
-    from ldpd.report import method_name
+    training settings, with this evaluation's action choice, and this evaluation's episode end
+    where it differs from the training's."""
+    from ldpd.report import evaluated_apart, method_name
 
     cfg = copy.deepcopy(trained)
     cfg.setdefault("eval", {})["deterministic"] = deterministic
-    return method_name(cfg)
+    return method_name(cfg) + evaluated_apart(trained, {"remove_exited": remove_exited})
 
 
 def evaluate(cfg: DictConfig, run_dir: str) -> dict:
@@ -144,8 +146,9 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
             cfg.scenario = trained["scenario"]
         if not _overridden(("density",)):
             cfg.density = trained["density"]
-        if not _overridden(("env.speed_limit",)):  # the HVs it was trained among (the
-            cfg.env.speed_limit = run_speed_limit(trained)  # default changed: docs/env.md)
+        for k in RUN_ENV_KEYS:  # the HVs it was trained among and its episode's end, whose
+            if not _overridden((f"env.{k}", f"env.overrides.{k}")):  # defaults changed
+                cfg.env[k] = run_env_value(trained, k)  # (docs/env.md)
         cfg.algo = algo_config(trained["algo"])
         check(cfg)
         device = resolve_device(str(cfg.device))
@@ -156,9 +159,10 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         name = trained["algo"]["name"]
         extra = {"checkpoint": str(cfg.checkpoint), "trained_on": {
             "scenario": trained["scenario"], "density": trained["density"],
-            "speed_limit": run_speed_limit(trained),
+            **{k: run_env_value(trained, k) for k in RUN_ENV_KEYS},
             "episodes": int(state["episode"]), "seed": trained["seed"],
-            "method": _trained_method(trained, bool(cfg.eval.deterministic))}}
+            "method": _trained_method(trained, bool(cfg.eval.deterministic),
+                                      bool(env_overrides(cfg)["remove_exited"]))}}
     else:
         if cfg.driver not in DRIVERS:
             raise ValueError(f"driver={cfg.driver!r}: allowed values are {', '.join(DRIVERS)}")
@@ -192,7 +196,8 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         recorder.close()
     result = {"algo": name, "scenario": int(cfg.scenario), "density": str(cfg.density),
               "seed": int(cfg.seed), "backend": str(cfg.env.backend),
-              "deterministic": bool(cfg.eval.deterministic), **summarise(episodes),
+              "deterministic": bool(cfg.eval.deterministic),
+              "remove_exited": bool(env_overrides(cfg)["remove_exited"]), **summarise(episodes),
               **extra}
     if teacher is not None:
         stats = teacher.stats_dict()

@@ -106,9 +106,10 @@ def _ci(vals):
     return m, h, int(v.size)
 
 
-def episodes(scenario: int, density: str, n: int, seed0: int = 0):
-    """n episodes of ``rule_policy`` on both backends from the same episode seeds."""
-    cfg = {"scenario": scenario, "density": density}
+def episodes(scenario: int, density: str, n: int, seed0: int = 0, env_cfg: dict | None = None):
+    """n episodes of ``rule_policy`` on both backends from the same episode seeds (``env_cfg``:
+    more env keys, e.g. ``{"remove_exited": False}``, the lineage's episode)."""
+    cfg = {"scenario": scenario, "density": density, **(env_cfg or {})}
     seeds = np.arange(seed0, seed0 + n, dtype=np.int64)
     t0 = time.perf_counter()
     hw = []

@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import functools
 import json
 import math
 import sys
@@ -34,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ldpd.envs.config import run_speed_limit
+from ldpd.envs.config import RUN_ENV_KEYS, run_env_value
 
 SCENARIOS = (1, 2)
 DENSITIES = ("easy", "medium", "hard")
@@ -46,8 +47,8 @@ VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0,
                 "train.update_schedule": "batch", "env.num_envs": 8, "safety.students": False,
                 "teacher.model": "ldpd_expert/v1", "teacher.query": "every",
                 "teacher.expert.cruise_speed": 25.0, "teacher.expert.time_gap": 1.0,
-                "env.speed_limit": 30.0, "algo.reward_type": "local", "algo.action_masking": True,
-                "eval.deterministic": False}
+                "env.speed_limit": 30.0, "env.remove_exited": False, "algo.reward_type": "local",
+                "algo.action_masking": True, "eval.deterministic": False}
 
 # ---------------------------------------------------------------------- the paper's numbers
 # Table I: success rate (%) by scenario, model, density
@@ -123,9 +124,13 @@ def _get(cfg: dict, path: str):
 # per batch, which differs from the default only with env.num_envs > 1)
 LEGACY = {"train.update_schedule": lambda cfg: "batch" if (_get(cfg, "env.num_envs") or 1) > 1
           else "episode",
-          # before env.speed_limit (fourth session) the lanes had highway-env's 20 m/s unless
-          # env.overrides.speed_limit said otherwise
-          "env.speed_limit": run_speed_limit}
+          # before env.speed_limit (fourth session) the lanes had highway-env's 20 m/s, and
+          # before env.remove_exited (seventh) vehicles left at the road's end, unless
+          # env.overrides said otherwise
+          **{f"env.{k}": functools.partial(run_env_value, key=k) for k in RUN_ENV_KEYS}}
+
+
+ENV_KEYS = tuple(f"env.{k}" for k in RUN_ENV_KEYS)
 
 
 def variant_suffix(cfg: dict, name: str) -> str:
@@ -135,7 +140,7 @@ def variant_suffix(cfg: dict, name: str) -> str:
     extra = []
     driver = name.startswith("driver_")
     for key, default in VARIANT_KEYS.items():
-        if key == "env.speed_limit":  # the HVs' speed: every run's and every driver's env
+        if key in ENV_KEYS:  # the HVs' speed, the episode's end: every run's and driver's env
             applies = True
         elif driver:  # a driver trains nothing: only the expert it runs can differ
             applies = key.startswith("teacher.expert.")
@@ -152,7 +157,7 @@ def variant_suffix(cfg: dict, name: str) -> str:
             extra.append(f"{key}={v}")
     # any other change to the env itself (e.g. env.overrides.duration=10) is another experiment
     overrides = _get(cfg, "env.overrides") or {}
-    extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides) if k != "speed_limit"]
+    extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides) if k not in RUN_ENV_KEYS]
     return f"[{','.join(extra)}]" if extra else ""
 
 
@@ -163,13 +168,23 @@ def method_name(cfg: dict) -> str:
 
 #: a training run's final checkpoint evaluated again with the other action choice
 #: (``experiments/eval_again.py``: sampled actions for a run evaluated with argmax ones, argmax
-#: for a sampled one)
+#: for a sampled one); ``eval_again_*.json``: with another setting (``--set``)
 AGAIN = ("eval_sampled.json", "eval_argmax.json")
+
+
+def evaluated_apart(cfg: dict, result: dict) -> str:
+    """`` (evaluated with env.remove_exited=False)`` where an evaluation ran the env otherwise
+    than its run trained in (a checkpoint scored in the lineage's episode), else ""."""
+    v = result.get("remove_exited")
+    if v is None or bool(v) == run_env_value(cfg, "remove_exited"):
+        return ""
+    return f" (evaluated with env.remove_exited={bool(v)})"
 
 
 def _again_run(run: dict, path: Path) -> dict:
     """The run once more, with its final evaluation from ``path`` and named by that
-    evaluation's ``eval.deterministic``. No curve: its interval evaluations were not redone."""
+    evaluation's ``eval.deterministic`` (and its env's end, where it differs from the run's).
+    No curve: its interval evaluations were not redone."""
     try:
         result = json.loads(path.read_text())
     except json.JSONDecodeError as e:
@@ -178,8 +193,15 @@ def _again_run(run: dict, path: Path) -> dict:
     cfg.setdefault("eval", {})["deterministic"] = bool(
         result.get("deterministic", path.name == "eval_argmax.json"))
     name = str(_get(cfg, "algo.name"))
+    method = (name + variant_suffix(cfg, name) + evaluated_apart(run["cfg"], result)
+              if run["cfg"] else run["method"])
     return {**run, "eval": result, "cfg": cfg, "curve": None, "final_from": path.name,
-            "method": name + variant_suffix(cfg, name) if run["cfg"] else run["method"]}
+            "method": method}
+
+
+def _again_files(d: Path) -> list[Path]:
+    """A run's evaluations again (``AGAIN``, then ``eval_again_*.json`` in name order)."""
+    return [d / n for n in AGAIN if (d / n).exists()] + sorted(d.glob("eval_again_*.json"))
 
 
 def load_runs(paths) -> list[dict]:
@@ -216,7 +238,7 @@ def load_runs(paths) -> list[dict]:
                     run["method"] = str(trained["method"])  # a checkpoint: its training's name
             runs.append(run)
             if kind == "train":
-                runs += [_again_run(run, d / n) for n in AGAIN if (d / n).exists()]
+                runs += [_again_run(run, p) for p in _again_files(d)]
     # runs of several budgets in one report: each budget but the largest is its own row (one
     # budget, e.g. all of a reproduce at budget=quarter, needs no label)
     budgets = {_get(r["cfg"], "train.episodes") for r in runs if r["kind"] == "train"}
@@ -519,7 +541,8 @@ def report(paths, out: Path) -> Path:
     parts = ["# Reproduction report", "",
              f"{len(runs) - again} run directories: "
              f"{sum(r['kind'] == 'train' and 'final_from' not in r for r in runs)} training "
-             f"runs ({again} of them evaluated again, `{'` / `'.join(AGAIN)}`: their own rows), "
+             f"runs ({again} evaluations again, `{'` / `'.join(AGAIN)}` / `eval_again_*.json`: rows "
+             "of their own), "
              f"{sum(r['kind'] == 'eval' for r in runs)} evaluations, "
              f"{sum(r['kind'] == 'duplicate' for r in runs)} repeats of a run (not counted). Each cell: this "
              "platform's mean ± the 95% interval over seeds (n = seeds), then / the paper's "

@@ -30,7 +30,7 @@ from torchrl.collectors import Collector
 from torchrl.modules import MaskedCategorical, ProbabilisticActor
 
 from ldpd.config import ExperimentConfigError, env_overrides
-from ldpd.envs.config import run_speed_limit
+from ldpd.envs.config import RUN_ENV_KEYS, run_env_value
 from ldpd.environment import (base_env, make_env, make_policy, record_transform,
                               teacher_transform)
 from ldpd.evaluation import run_episode_groups, run_episodes, student_act, summarise
@@ -272,10 +272,11 @@ class Trainer:
     def _check_same_run(self, path: str, before: dict) -> None:
         """Settings a run cannot change halfway (its curve would mix two experiments): a
         default changed since the checkpoint was written (eval.deterministic in the sixth
-        session, env.speed_limit in the fourth) would otherwise do that silently."""
+        session, env.speed_limit in the fourth, env.remove_exited in the seventh) would otherwise
+        do that silently."""
         def fixed(c: dict) -> dict:  # configs without eval.deterministic evaluated argmax
             return {"eval.deterministic": bool((c.get("eval") or {}).get("deterministic", True)),
-                    "env.speed_limit": run_speed_limit(c),
+                    **{f"env.{k}": run_env_value(c, k) for k in RUN_ENV_KEYS},
                     "scenario": c.get("scenario"), "density": c.get("density")}
 
         was, is_ = fixed(before), fixed(OmegaConf.to_container(self.cfg, resolve=True))
@@ -500,7 +501,8 @@ class Trainer:
         summary, episodes = self.evaluate(list(cfg.eval.seeds), phase="final")
         result = {"algo": cfg.algo.name, "scenario": int(cfg.scenario),
                   "density": str(cfg.density), "seed": int(cfg.seed),
-                  "deterministic": bool(cfg.eval.deterministic), **summary}
+                  "deterministic": bool(cfg.eval.deterministic),
+                  "remove_exited": bool(env_overrides(cfg)["remove_exited"]), **summary}
         if self.teacher_cfg is not None:  # how much of the teaching was the teacher's own answer
             st = self._teacher_stats()
             result["teacher_model"] = str(self.teacher_cfg.model)

@@ -86,7 +86,9 @@ LDPD_DEFAULTS: dict[str, Any] = {
     # Vectorised closest-lane search and collision broad phase (same results as highway-env's
     # loops); False runs highway-env's own Road, for benchmarks and cross-checks.
     "fast_road": True,
-    # Episode end.
+    # Episode end. remove_exited: a vehicle past the road's end leaves it, and an episode in
+    # which every CAV has left is over. The lineage's env never removed one (its CAVs drive on
+    # past x 520 until the horizon); ldpd.run's env.remove_exited=false gives that episode.
     "terminate_on": "cav_crash",
     "remove_exited": True,
 }
@@ -132,14 +134,28 @@ def _range(key: str, v: Any) -> None:
         raise ConfigError(f"{key}={v!r}: expected [min, max] integers with 0 <= min <= max")
 
 
-def run_speed_limit(run_cfg: dict) -> float:
-    """The lanes' limit a run's config (a plain dict: config.yaml, a checkpoint's) ran with:
-    its ``env.speed_limit``; a config from before that key had its
-    ``env.overrides.speed_limit`` or highway-env's lane default."""
+#: the env keys a run sets as ``env.KEY`` (``ldpd.config.EnvConfig``), whose run-level default
+#: differs from the env's own (``LDPD_DEFAULTS``): an old run's config without the key ran with
+#: its ``env.overrides.KEY`` or the env's default
+RUN_ENV_KEYS = ("speed_limit", "remove_exited")
+
+
+def run_env_value(run_cfg: dict, key: str):
+    """What a run's config (a plain dict: config.yaml, a checkpoint's) ran the env with for one
+    of ``RUN_ENV_KEYS``: its ``env.KEY``; a config from before that key had its
+    ``env.overrides.KEY`` or the env's default (``LDPD_DEFAULTS``)."""
+    if key not in RUN_ENV_KEYS:
+        raise KeyError(f"{key!r}: run-level env keys are {', '.join(RUN_ENV_KEYS)}")
     env = run_cfg.get("env") or {}
-    if env.get("speed_limit") is not None:
-        return float(env["speed_limit"])
-    return float((env.get("overrides") or {}).get("speed_limit", LDPD_DEFAULTS["speed_limit"]))
+    v = env.get(key)
+    if v is None:
+        v = (env.get("overrides") or {}).get(key, LDPD_DEFAULTS[key])
+    return type(LDPD_DEFAULTS[key])(v)
+
+
+def run_speed_limit(run_cfg: dict) -> float:
+    """The lanes' limit a run's config ran with (``run_env_value(run_cfg, "speed_limit")``)."""
+    return run_env_value(run_cfg, "speed_limit")
 
 
 def validate_config(overrides: dict | None, base: dict | None = None) -> dict:

@@ -355,6 +355,7 @@ class MergeEnv(AbstractEnv):
                              else (np.nan, np.nan) for v in vehicles], dtype=float).reshape(-1, 2),
             dt=1.0 / self.cfg["simulation_frequency"],
             frames=self.cfg["simulation_frequency"] // self.cfg["policy_frequency"],
+            remove_exited=bool(self.cfg["remove_exited"]),
         )
 
     def render(self):

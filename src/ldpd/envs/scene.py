@@ -43,6 +43,9 @@ class Scene:
     impact: np.ndarray | None = None
     dt: float = 1.0 / 15
     frames: int = 3  # simulation steps per decision
+    # whether a vehicle past the road's end leaves it (the env's remove_exited): a prediction
+    # from this scene (the Safety Checker's, the tools') rolls the road on as the env does
+    remove_exited: bool = True
 
     @property
     def n(self) -> int:

@@ -633,7 +633,8 @@ class BatchedMergeEnv(BatchedEnvBase):
             crashed=st.crashed[rows], timer=np.where(st.kind[rows] == HV, st.timer[rows], 0.0),
             agent_vehicle=agent_vehicle, action_mask=X.to_numpy(self.action_masks([b])[0]),
             target_speeds=self._ts.copy(), hv_params=dict(self.cfg["hv_params"]),
-            impact=imp.reshape(-1, 2), dt=self.dt, frames=self.frames)
+            impact=imp.reshape(-1, 2), dt=self.dt, frames=self.frames,
+            remove_exited=bool(self.cfg["remove_exited"]))
 
     def counts(self, envs: Sequence[int] | None = None) -> tuple[np.ndarray, np.ndarray]:
         e = self.env_indices(envs)

@@ -466,12 +466,15 @@ class SimState:
 
     @classmethod
     def from_scene(cls, scene, impact: np.ndarray | None = None,
-                   remove_exited: bool = True) -> "SimState":
+                   remove_exited: bool | None = None) -> "SimState":
         """A state from a :class:`~ldpd.envs.scene.Scene`.
 
         A Scene's ``impact`` [N, 2] (NaN rows = none) restores highway-env's pending collision
         displacement (applied one frame after the overlap was detected); ``impact=`` overrides
-        it. Without it the first frame after a collision can differ."""
+        it. Without it the first frame after a collision can differ. ``remove_exited``: the
+        scene's own (its env's setting) unless given."""
+        if remove_exited is None:
+            remove_exited = bool(getattr(scene, "remove_exited", True))
         lt = lane_table(scene.road)
         n = scene.n
         if impact is None:

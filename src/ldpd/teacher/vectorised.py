@@ -157,6 +157,7 @@ class SceneBatch:
     hv_params: dict
     dt: float
     frames: int
+    remove_exited: bool  # the envs' (Scene.remove_exited): do vehicles leave at the road's end
     t: np.ndarray  # [B]
     step: np.ndarray  # [B]
     scenes: list = field(default_factory=list, repr=False)
@@ -171,10 +172,12 @@ class SceneBatch:
     def alive(self) -> np.ndarray:
         return self.agent_vehicle >= 0
 
-    def sim_state(self, remove_exited: bool = True) -> P.SimState:
+    def sim_state(self, remove_exited: bool | None = None) -> P.SimState:
         """The B envs as one multi-block :class:`~ldpd.sim.physics.SimState` (``nb = B``),
-        each block as ``SimState.from_scene`` of its scene, padded with absent rows."""
+        each block as ``SimState.from_scene`` of its scene, padded with absent rows
+        (``remove_exited``: the scenes' own unless given)."""
         B, N = self.B, self.N
+        remove_exited = self.remove_exited if remove_exited is None else remove_exited
         lt = P.lane_table(self.road)
         has = ~np.isnan(self.impact).any(axis=2)
         imp = np.where(has[..., None], self.impact, 0.0)
@@ -216,9 +219,10 @@ def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
     for s in scenes[1:]:
         if (s.road != s0.road or s.dt != s0.dt or s.frames != s0.frames
                 or not np.array_equal(s.target_speeds, s0.target_speeds)
-                or dict(s.hv_params) != dict(s0.hv_params)):
-            raise ValueError("stack_scenes: the scenes must share road, dt, frames, target speeds "
-                             "and HV parameters (one env configuration)")
+                or dict(s.hv_params) != dict(s0.hv_params)
+                or getattr(s, "remove_exited", True) != getattr(s0, "remove_exited", True)):
+            raise ValueError("stack_scenes: the scenes must share road, dt, frames, target speeds, "
+                             "HV parameters and remove_exited (one env configuration)")
     B = len(scenes)
     N = max(1, max(s.n for s in scenes))
     A = max(int(s.agent_vehicle.shape[0]) for s in scenes)
@@ -246,6 +250,7 @@ def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
                       agent_vehicle=av, action_mask=mask, n_slots=n_slots,
                       target_speeds=np.asarray(s0.target_speeds, dtype=float),
                       hv_params=dict(s0.hv_params), dt=float(s0.dt), frames=int(s0.frames),
+                      remove_exited=bool(getattr(s0, "remove_exited", True)),
                       t=t, step=step, scenes=scenes, vehicles=out)
 
 

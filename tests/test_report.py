@@ -196,3 +196,22 @@ def test_a_checkpoint_in_the_lineages_episode_is_named_apart(tmp_path):
     assert ("| easy | maa2c[env.remove_exited=True] (evaluated with env.remove_exited=False) | "
             "58.00 ± 4.97 (n=3) / 67.52 |") in text
     assert "| easy | maa2c | 70.00 (n=1) / 67.52 |" in text
+
+
+def test_dilu_rows_per_env_and_model(tmp_path):
+    # the DiLu-style driver in Table I: a row per env variant and model (an evaluation made
+    # before env.remove_exited is [env.remove_exited=True], next to one in today's env)
+    for name, cfg, success in (("dilu_old", {"env": {"speed_limit": 30.0}}, 0.9),
+                               ("dilu_new", {"env": {"speed_limit": 30.0,
+                                                     "remove_exited": False}}, 1.0)):
+        d = tmp_path / "runs" / name
+        d.mkdir(parents=True)
+        (d / "eval.json").write_text(json.dumps({
+            "algo": "driver_dilu", "scenario": 1, "density": "easy", "seed": 0,
+            "model": "ldpd_expert/v1", "reward": 50.0, "success_rate": success,
+            "collision_rate": 1 - success}))
+        (d / "config.yaml").write_text(yaml.safe_dump(cfg))
+    text = report([tmp_path / "runs"], tmp_path / "report").read_text()
+    assert ("| 1 | DiLu-style (driver=dilu[env.remove_exited=True], ldpd_expert/v1) | "
+            "90% (n=1) / 96% |") in text
+    assert "| 1 | DiLu-style (driver=dilu, ldpd_expert/v1) | 100% (n=1) / 96% |" in text

@@ -364,13 +364,15 @@ def table1(runs) -> tuple[list[str], list[dict]]:
                     *[(f"offline expert ({_driver_label(m)})",
                        lambda d, m=m: _select(evals, method=m, scenario=s, density=d), None)
                       for m in _expert_methods(evals)]]
-        dilu_models = sorted({str(r["eval"].get("model")) for r in evals
-                              if r["method"] == "driver_dilu"}) or ["(any model)"]
-        entries += [(f"DiLu-style (driver=dilu, {m})",
-                     lambda d, m=m: [r for r in _select(evals, method="driver_dilu", scenario=s,
-                                                        density=d)
-                                     if str(r["eval"].get("model")) == m],
-                     PAPER_T1[s]["DiLu"]) for m in dilu_models]
+        # DiLu: a row per env variant (as the expert's) and model
+        dilu = sorted({(r["method"], str(r["eval"].get("model"))) for r in evals
+                       if r["method"].split("[")[0] == "driver_dilu"}) \
+            or [("driver_dilu", "(any model)")]
+        entries += [(f"DiLu-style ({_driver_label(v)}, {m})",
+                     lambda d, v=v, m=m: [r for r in _select(evals, method=v, scenario=s,
+                                                             density=d)
+                                          if str(r["eval"].get("model")) == m],
+                     PAPER_T1[s]["DiLu"]) for v, m in dilu]
         entries += [(f"Ours: LDPD students ({m})",
                      lambda d, m=m: _select(runs, method=m, kind="train", scenario=s, density=d),
                      PAPER_T1[s]["Ours"]) for m in _ldpd_methods(runs)]

@@ -1,0 +1,6 @@
+- driver=expert
+- scenario=2
+- density=easy
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- record.enabled=false

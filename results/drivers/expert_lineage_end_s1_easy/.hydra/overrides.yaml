@@ -1,0 +1,4 @@
+- driver=expert
+- scenario=1
+- density=easy
+- record.enabled=false

@@ -1,0 +1,4 @@
+- driver=expert
+- scenario=1
+- density=hard
+- record.enabled=false

@@ -1,0 +1,4 @@
+- driver=expert
+- scenario=2
+- density=easy
+- record.enabled=false

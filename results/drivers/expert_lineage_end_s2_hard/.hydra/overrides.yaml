@@ -1,0 +1,4 @@
+- driver=expert
+- scenario=2
+- density=hard
+- record.enabled=false

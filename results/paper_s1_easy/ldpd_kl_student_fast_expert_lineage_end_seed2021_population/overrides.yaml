@@ -1,0 +1,11 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- seed=2021
+- +env.overrides.remove_exited=False
+- teaching.extra_steps=kl
+- teaching.execute=student
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- train.progress=log

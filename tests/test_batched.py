@@ -354,3 +354,25 @@ def test_the_road_end_on_both_backends(remove_exited):
     else:
         assert not info["all_exited"] and step == info["steps"] == 100
         assert len(past_end) >= 5 and past_end[-5:] == [1.0] * 5
+
+
+def test_predictions_roll_the_road_on_as_the_env_does():
+    """Scene.remove_exited carries the env's setting into the Safety Checker's and the tools'
+    rollouts: a CAV 5 m before the road's end is still on the road 5 decisions later in the
+    lineage's episode, and gone where vehicles leave; scenes of both kinds never stack."""
+    import dataclasses
+
+    from ldpd.teacher.vectorised import stack_scenes
+
+    cfg = {"scenario": 1, "cav_range": [1, 1], "hv_range": [0, 0], "remove_exited": False}
+    be = BatchedMergeEnv(cfg, num_envs=1, seed=5)
+    while float(be.sim_state(0).x[0]) < 515:
+        be.step_arrays(np.array([[FASTER]]))
+    scene = be.scene(0)
+    assert scene.remove_exited is False
+    for keep, sc in ((True, scene), (False, dataclasses.replace(scene, remove_exited=True))):
+        tr = P.predict(sc, [FASTER], 5)
+        assert tr.x[-1, 0] > 520 and bool(tr.present[-1, 0]) is keep
+        assert stack_scenes([sc]).sim_state().remove_exited is (not keep)
+    with pytest.raises(ValueError, match="remove_exited"):
+        stack_scenes([scene, dataclasses.replace(scene, remove_exited=True)])

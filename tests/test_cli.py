@@ -239,6 +239,10 @@ def test_checkpoint_in_the_lineages_episode_on_both_backends(runs):
         results[backend] = json.loads((out / "eval.json").read_text())
     h, b = results["highway"], results["batched"]
     assert h["remove_exited"] is b["remove_exited"] is False
+    # no CAV left: an episode without a crash runs to the horizon
+    for out in (tmp / "lineage_end_highway", tmp / "lineage_end_batched"):
+        eps = json.loads((out / "eval_episodes.json").read_text())
+        assert all(e["steps"] == 100 and not e["all_exited"] for e in eps if not e["collision"])
     assert h["trained_on"]["remove_exited"] is True
     assert h["trained_on"]["method"].endswith(" (evaluated with env.remove_exited=False)")
     assert b["success_rate"] == h["success_rate"] and b["collision_rate"] == h["collision_rate"]

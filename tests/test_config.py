@@ -281,7 +281,10 @@ def test_the_episode_end_a_run_ran_with():
 def test_the_speed_limit_a_run_ran_with():
     """What ldpd.evaluate gives a checkpoint and ldpd.report a run directory: env.speed_limit,
     or for a config from before that key, env.overrides.speed_limit or highway-env's 20."""
-    from ldpd.envs.config import run_speed_limit
+    from ldpd.envs.config import run_env_value
+
+    def run_speed_limit(c):
+        return run_env_value(c, "speed_limit")
 
     assert run_speed_limit({"env": {"speed_limit": 30.0, "overrides": {}}}) == 30.0
     assert run_speed_limit({"env": {"num_envs": 8, "overrides": {"speed_limit": 30}}}) == 30.0

@@ -129,7 +129,7 @@ def _trained_method(trained: dict, deterministic: bool, remove_exited: bool) -> 
 
     cfg = copy.deepcopy(trained)
     cfg.setdefault("eval", {})["deterministic"] = deterministic
-    return method_name(cfg) + evaluated_apart(trained, {"remove_exited": remove_exited})
+    return method_name(cfg) + evaluated_apart(trained, remove_exited)
 
 
 def evaluate(cfg: DictConfig, run_dir: str) -> dict:

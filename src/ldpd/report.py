@@ -172,10 +172,11 @@ def method_name(cfg: dict) -> str:
 AGAIN = ("eval_sampled.json", "eval_argmax.json")
 
 
-def evaluated_apart(cfg: dict, result: dict) -> str:
+def evaluated_apart(cfg: dict, remove_exited: bool | None) -> str:
     """`` (evaluated with env.remove_exited=False)`` where an evaluation ran the env otherwise
-    than its run trained in (a checkpoint scored in the lineage's episode), else ""."""
-    v = result.get("remove_exited")
+    than its run (``cfg``) trained in (a checkpoint scored in the lineage's episode), else ""
+    (also for an evaluation that did not record it: None)."""
+    v = remove_exited
     if v is None or bool(v) == run_env_value(cfg, "remove_exited"):
         return ""
     return f" (evaluated with env.remove_exited={bool(v)})"
@@ -193,7 +194,7 @@ def _again_run(run: dict, path: Path) -> dict:
     cfg.setdefault("eval", {})["deterministic"] = bool(
         result.get("deterministic", path.name == "eval_argmax.json"))
     name = str(_get(cfg, "algo.name"))
-    method = (name + variant_suffix(cfg, name) + evaluated_apart(run["cfg"], result)
+    method = (name + variant_suffix(cfg, name) + evaluated_apart(run["cfg"], result.get("remove_exited"))
               if run["cfg"] else run["method"])
     return {**run, "eval": result, "cfg": cfg, "curve": None, "final_from": path.name,
             "method": method}

@@ -153,11 +153,6 @@ def run_env_value(run_cfg: dict, key: str):
     return type(LDPD_DEFAULTS[key])(v)
 
 
-def run_speed_limit(run_cfg: dict) -> float:
-    """The lanes' limit a run's config ran with (``run_env_value(run_cfg, "speed_limit")``)."""
-    return run_env_value(run_cfg, "speed_limit")
-
-
 def validate_config(overrides: dict | None, base: dict | None = None) -> dict:
     """Merge ``overrides`` over the defaults and check every key and value."""
     cfg = copy.deepcopy(base if base is not None else LDPD_DEFAULTS)

@@ -474,7 +474,7 @@ class SimState:
         it. Without it the first frame after a collision can differ. ``remove_exited``: the
         scene's own (its env's setting) unless given."""
         if remove_exited is None:
-            remove_exited = bool(getattr(scene, "remove_exited", True))
+            remove_exited = bool(scene.remove_exited)
         lt = lane_table(scene.road)
         n = scene.n
         if impact is None:

@@ -220,7 +220,7 @@ def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
         if (s.road != s0.road or s.dt != s0.dt or s.frames != s0.frames
                 or not np.array_equal(s.target_speeds, s0.target_speeds)
                 or dict(s.hv_params) != dict(s0.hv_params)
-                or getattr(s, "remove_exited", True) != getattr(s0, "remove_exited", True)):
+                or s.remove_exited != s0.remove_exited):
             raise ValueError("stack_scenes: the scenes must share road, dt, frames, target speeds, "
                              "HV parameters and remove_exited (one env configuration)")
     B = len(scenes)
@@ -250,7 +250,7 @@ def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
                       agent_vehicle=av, action_mask=mask, n_slots=n_slots,
                       target_speeds=np.asarray(s0.target_speeds, dtype=float),
                       hv_params=dict(s0.hv_params), dt=float(s0.dt), frames=int(s0.frames),
-                      remove_exited=bool(getattr(s0, "remove_exited", True)),
+                      remove_exited=bool(s0.remove_exited),
                       t=t, step=step, scenes=scenes, vehicles=out)
 
 

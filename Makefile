@@ -23,10 +23,11 @@ install: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python -m ldpd.run experiment=demo
 
-# Two workers, one file each at a time (a file's module fixtures train once): the suite's
-# ~13 min on one core of this 2-core VM become ~7.
+# Two workers, test by test; tests that share a module fixture (a trained smoke run) go to one
+# worker together, so it is built once (tests/conftest.py). One file per worker left the
+# CLI tests' file alone on one worker for half of the suite's time.
 test: $(STAMP)
-	$(BIN)/python -m pytest -n 2 --dist loadfile tests
+	$(BIN)/python -m pytest -n 2 --dist loadgroup tests
 
 bench: $(STAMP)
 	$(BIN)/python -m ldpd.bench

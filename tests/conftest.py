@@ -28,3 +28,18 @@ def _loopback_only(monkeypatch):
         return real_connect(self, addr)
 
     monkeypatch.setattr(socket.socket, "connect", connect)
+
+
+def pytest_collection_modifyitems(config, items):
+    """`make test` runs `-n 2 --dist loadgroup`: tests are spread one by one over the workers,
+    except those that share a module-scoped fixture (a trained smoke run, a built env), which
+    go to one worker together, so that the fixture is built once."""
+    for item in items:
+        info = getattr(item, "_fixtureinfo", None)
+        if info is None:
+            continue
+        shared = sorted(name for name, defs in info.name2fixturedefs.items()
+                        if defs and defs[-1].scope in ("module", "package", "session")
+                        and defs[-1].baseid)  # pytest's own session fixtures have no baseid
+        if shared:
+            item.add_marker(pytest.mark.xdist_group(f"{item.module.__name__}:{','.join(shared)}"))

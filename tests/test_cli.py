@@ -43,6 +43,9 @@ def rows(run_dir: Path) -> list[dict]:
 # sampled default) and vehicles that leave at the road's end (they predate the lineage's end)
 OLD_DEFAULTS = ("env.speed_limit=20", "eval.deterministic=true", "env.remove_exited=true")
 HIGHWAY = ("env.backend=highway", *OLD_DEFAULTS)
+# 40-step episodes for the tests of plumbing (resume, sweeps, loggers, the teacher's requests):
+# what they check does not need the 100-step horizon, and the suite's time does
+SHORT = "+env.overrides.duration=8"
 
 
 @pytest.fixture(scope="module")
@@ -79,9 +82,9 @@ def test_same_seed_same_eval_json(runs):
 
 
 def test_resume_continues_metrics(tmp_path):
-    first = train(tmp_path, "first", "train.episodes=3")
+    first = train(tmp_path, "first", "train.episodes=3", SHORT)
     assert [int(r["episode"]) for r in rows(first)] == [0, 3]
-    second = train(tmp_path, "second", "train.episodes=6", f"resume={first}")
+    second = train(tmp_path, "second", "train.episodes=6", f"resume={first}", SHORT)
     table = rows(second)
     assert [int(r["episode"]) for r in table] == [0, 3, 6]
     assert table[0] == rows(first)[0]  # copied, not recomputed
@@ -89,7 +92,7 @@ def test_resume_continues_metrics(tmp_path):
     assert json.loads((second / "eval.json").read_text())["episodes"] == 2
     # a run evaluated with argmax actions (every run before the sampled default) does not go
     # on sampled: one line that says what to add
-    r = cli("ldpd.run", "experiment=smoke", "train.episodes=6", f"resume={first}",
+    r = cli("ldpd.run", "experiment=smoke", "train.episodes=6", f"resume={first}", SHORT,
             "eval.deterministic=true", f"hydra.run.dir={tmp_path}/third", cwd=tmp_path)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "ran with eval.deterministic=False, this run says eval.deterministic=True" in r.stderr
@@ -97,7 +100,7 @@ def test_resume_continues_metrics(tmp_path):
     assert not (tmp_path / "third" / "metrics.csv").exists()
     # nor does a run whose vehicles left at the road's end (every run before the seventh
     # session) go on in the lineage's episode, or the other way round
-    r = cli("ldpd.run", "experiment=smoke", "train.episodes=6", f"resume={first}",
+    r = cli("ldpd.run", "experiment=smoke", "train.episodes=6", f"resume={first}", SHORT,
             "env.remove_exited=true", f"hydra.run.dir={tmp_path}/fourth", cwd=tmp_path)
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "ran with env.remove_exited=False, this run says env.remove_exited=True" in r.stderr
@@ -113,7 +116,7 @@ def test_resume_bad_path_is_one_clear_line(tmp_path):
 @pytest.mark.parametrize("launcher", ["joblib", "submitit_local"])
 def test_sweep_two_seeds(tmp_path, launcher):
     sweep = tmp_path / "sweep"
-    r = cli("ldpd.run", "-m", "seed=0,1", "experiment=smoke", "train.episodes=3",
+    r = cli("ldpd.run", "-m", "seed=0,1", "experiment=smoke", "train.episodes=3", SHORT,
             "eval.seeds=[0]", f"hydra/launcher={launcher}", f"hydra.sweep.dir={sweep}",
             *(["hydra.launcher.n_jobs=2"] if launcher == "joblib" else
               ["hydra.launcher.timeout_min=5"]), cwd=tmp_path, timeout=600)
@@ -171,7 +174,7 @@ def test_evaluate_checkpoint_on_another_density(runs):
 
 def test_wandb_offline_logger(tmp_path):
     run_dir = tmp_path / "wb"
-    r = cli("ldpd.run", "experiment=smoke", "train.episodes=3", "logger=wandb",
+    r = cli("ldpd.run", "experiment=smoke", "train.episodes=3", "logger=wandb", SHORT,
             f"hydra.run.dir={run_dir}", cwd=tmp_path, env_extra={"WANDB_MODE": "offline"})
     assert r.returncode == 0, r.stderr[-3000:]
     runs_ = list((run_dir / "wandb").glob("offline-run-*"))
@@ -184,7 +187,7 @@ def test_ldpd_distils_then_stops_calling_the_teacher(tmp_path):
     runs_ = {}
     for engine in ("auto", "react"):
         d = train(tmp_path, engine, "algo=ldpd", "teaching.episodes=3", "train.episodes=6",
-                  f"teacher.engine={engine}")
+                  f"teacher.engine={engine}", SHORT)
         table = rows(d)
         assert len(table) == 3 and int(table[0]["episode"]) == 0 and int(table[2]["episode"]) >= 6
         during, after = table[1], table[2]
@@ -216,7 +219,7 @@ def test_ldpd_with_an_llm_teacher_over_http(tmp_path, fake_llm):
     d = train(tmp_path, "llm", "algo=ldpd", "teacher=llm", "teacher.model=openai/fake",
               f"teacher.api_base={fake_llm.api_base}", "teacher.use_tools=false",
               "teacher.timeout_s=5", f"teacher.cache_dir={tmp_path}/cache",
-              "teaching.episodes=3", "train.episodes=4")
+              "teaching.episodes=3", "train.episodes=4", SHORT)
     table = rows(d)
     requests = float(table[1]["teacher/requests"])
     assert requests > 0 and fake_llm.count >= requests

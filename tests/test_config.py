@@ -290,3 +290,18 @@ def test_the_speed_limit_a_run_ran_with():
     assert run_speed_limit({"env": {"num_envs": 8, "overrides": {"speed_limit": 30}}}) == 30.0
     assert run_speed_limit({"env": {"num_envs": 8}}) == 20.0
     assert run_speed_limit({}) == 20.0
+
+
+def test_config_checks_do_not_load_torch():
+    """The whole config layer (schemas, checks, the teacher's and DiLu's configs) is torch-free,
+    so ``python -m ldpd.run`` refuses a bad override before torch and torchrl load (~1 s, not
+    ~8): a fresh interpreter imports it and finds neither in sys.modules."""
+    import subprocess
+    import sys
+
+    code = ("import sys, ldpd.config, ldpd.run; "
+            "print(sorted(m for m in ('torch', 'torchrl', 'tensordict', 'litellm', 'highway_env') "
+            "if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert r.stdout.strip() == "[]"

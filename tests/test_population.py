@@ -16,7 +16,8 @@ from ldpd.population import train_population
 from ldpd.record import list_episodes, load_episode
 from ldpd.trainer import Trainer
 
-BASE = ["experiment=smoke", "env.num_envs=2", "train.progress=none"]
+# 40-step episodes: equality to the runs alone does not need the 100-step horizon
+BASE = ["experiment=smoke", "env.num_envs=2", "train.progress=none", "+env.overrides.duration=8"]
 # timings, and the teacher's clocks, are the only columns that may differ
 TIMED = {"sps"}
 
@@ -46,29 +47,33 @@ def _same_run(a: Path, b: Path) -> None:
             np.testing.assert_array_equal(u["agents"]["action"], v["agents"]["action"])
 
 
-def test_a_population_of_every_algorithm_equals_the_runs_alone(tmp_path):
+# MAPPO on the team reward and MAACKTR on the regional one (which the shared env then gives
+# every run) next to MAA2C on its own reward, each as it trains alone; LDPD on two seeds
+POPULATIONS = {"plain": [("maa2c", 0, []), ("mappo", 2000, ["algo.reward_type=global"]),
+                         ("maacktr", 0, ["algo.reward_type=regional"])],
+               "ldpd": [("ldpd", 0, []), ("ldpd", 2021, [])]}
+
+
+@pytest.mark.parametrize("population", list(POPULATIONS))
+def test_a_population_of_every_algorithm_equals_the_runs_alone(tmp_path, population):
     """Five runs as two populations, each in one env of K x 2 envs, bit for bit as alone:
     MAA2C, MAPPO and MAACKTR (plain actors: one stacked forward for the three), and LDPD on
     two seeds (the teacher acting: each run's own policy; the teacher's schedule and its
     Safety Checker's noise per run)."""
-    # MAPPO on the team reward and MAACKTR on the regional one (which the shared env then
-    # gives every run) next to MAA2C on its own reward, each as it trains alone
-    populations = [[("maa2c", 0, []), ("mappo", 2000, ["algo.reward_type=global"]),
-                    ("maacktr", 0, ["algo.reward_type=regional"])],
-                   [("ldpd", 0, []), ("ldpd", 2021, [])]]
-    for runs in populations:
-        cfgs = [compose_config(BASE + [f"algo={a}", f"seed={s}"] + x) for a, s, x in runs]
-        dirs = [tmp_path / f"pop_{a}_{s}" for a, s, _ in runs]
-        results = train_population(cfgs, dirs)
-        for (a, s, x), d, r in zip(runs, dirs, results):
-            alone = tmp_path / f"alone_{a}_{s}"
-            got = Trainer(compose_config(BASE + [f"algo={a}", f"seed={s}"] + x), alone).train()
-            assert json.dumps(got, sort_keys=True) == json.dumps(r, sort_keys=True)  # NaN PET
-            _same_run(d, alone)
-    ldpd0, ldpd2021 = tmp_path / "pop_ldpd_0", tmp_path / "pop_ldpd_2021"
-    assert json.loads((ldpd0 / "eval.json").read_text())["teacher_model"] == "ldpd_expert/v1"
-    # the two LDPD runs were taught with their own seeds: not the same run twice
-    assert _rows(ldpd0)[1]["train_reward"] != _rows(ldpd2021)[1]["train_reward"]
+    runs = POPULATIONS[population]
+    cfgs = [compose_config(BASE + [f"algo={a}", f"seed={s}"] + x) for a, s, x in runs]
+    dirs = [tmp_path / f"pop_{a}_{s}" for a, s, _ in runs]
+    results = train_population(cfgs, dirs)
+    for (a, s, x), d, r in zip(runs, dirs, results):
+        alone = tmp_path / f"alone_{a}_{s}"
+        got = Trainer(compose_config(BASE + [f"algo={a}", f"seed={s}"] + x), alone).train()
+        assert json.dumps(got, sort_keys=True) == json.dumps(r, sort_keys=True)  # NaN PET
+        _same_run(d, alone)
+    if population == "ldpd":
+        ldpd0, ldpd2021 = tmp_path / "pop_ldpd_0", tmp_path / "pop_ldpd_2021"
+        assert json.loads((ldpd0 / "eval.json").read_text())["teacher_model"] == "ldpd_expert/v1"
+        # the two LDPD runs were taught with their own seeds: not the same run twice
+        assert _rows(ldpd0)[1]["train_reward"] != _rows(ldpd2021)[1]["train_reward"]
 
 
 def test_plain_actors_of_a_population_act_in_one_stacked_forward():
@@ -145,7 +150,7 @@ def test_the_population_launcher_runs_skips_and_resumes(tmp_path):
     sweep = tmp_path / "sweep"
     cmd = [sys.executable, "-m", "ldpd.run", "-m", "experiment=smoke", "density=easy,hard",
            "env.num_envs=2", "hydra/launcher=population", "hydra.launcher.processes=2",
-           f"hydra.sweep.dir={sweep}", "train.progress=log"]
+           f"hydra.sweep.dir={sweep}", "train.progress=log", "+env.overrides.duration=8"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     dirs = sorted(p for p in sweep.iterdir() if p.is_dir())

@@ -190,7 +190,8 @@ def test_cli_training_is_the_same_with_two_workers(tmp_path):
         r = subprocess.run(
             [sys.executable, "-m", "ldpd.run", "experiment=smoke", "env.backend=batched",
              "env.num_envs=4", f"env.workers={w}", "train.episodes=8", "train.eval_every=8",
-             "train.steps_per_batch=25", "eval.seeds=[0,1]", f"hydra.run.dir={run_dir}"],
+             "train.steps_per_batch=25", "eval.seeds=[0,1]", "+env.overrides.duration=8",
+             f"hydra.run.dir={run_dir}"],
             cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
         assert r.returncode == 0, r.stderr[-3000:]
         out[w] = ((run_dir / "metrics.csv").read_text(),

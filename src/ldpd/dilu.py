@@ -28,8 +28,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-import torch
-
 from ldpd.teacher.planner import Planner, system_prompt
 from ldpd.vocab import ACTION, ACTION_MASK, ACTIONS, IDLE, TEACHER_ACTION, TEACHER_VALID
 
@@ -172,6 +170,8 @@ class DiLuDriver:
         return self._reasoning[b] if b < len(self._reasoning) else None
 
     def __call__(self, td, env):
+        import torch  # lazy: ldpd.config imports this module for DiLuConfig
+
         scenes = env.scenes()
         decisions = self.teacher.decide_many(scenes)
         for b, (sc, d) in enumerate(zip(scenes, decisions)):

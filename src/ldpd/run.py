@@ -21,7 +21,6 @@ from ldpd.config import (ExperimentConfigError, check, conf_dir, register,  # no
                          resolve_implied)
 from ldpd.envs.config import ConfigError  # noqa: E402
 from ldpd.teacher.llm import LLMSetupError  # noqa: E402
-from ldpd.trainer import Trainer, resolve_device  # noqa: E402
 
 register()
 log = logging.getLogger("ldpd")
@@ -31,6 +30,10 @@ def prepare(cfg: DictConfig) -> None:
     """Validate, and resolve what the paper's names imply (algo=ldpd brings the teacher)."""
     resolve_implied(cfg)
     check(cfg)
+    # torch and torchrl load only once the config is valid, so a mistyped override is refused
+    # in about a second instead of after their import.
+    from ldpd.trainer import resolve_device
+
     resolve_device(str(cfg.device))  # device=cuda on a machine without one: say so now
 
 
@@ -45,6 +48,8 @@ def main(cfg: DictConfig) -> dict:
         prepare(cfg)
     except (ConfigError, ExperimentConfigError) as e:
         fail(e)
+    from ldpd.trainer import Trainer
+
     run_dir = HydraConfig.get().runtime.output_dir
     try:
         trainer = Trainer(cfg, run_dir)

@@ -13,6 +13,9 @@ from typing import Any
 from ldpd.vocab import ACTION_LABELS, ACTIONS  # noqa: F401  (re-exported: the env's action names)
 
 SCENARIOS = (1, 2)
+# the columns of a CAV's observation rows and of the critic's global state rows (both backends)
+OBS_FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
+STATE_FEATURES = ("presence", "is_cav", "x", "y", "vx", "vy", "cos_h", "sin_h")
 DENSITIES = ("easy", "medium", "hard")
 TERMINATE_ON = ("cav_crash", "any_crash", "never")
 OBS_BACKENDS = ("numpy", "highway")

@@ -33,8 +33,7 @@ from .spawn import draw_episode
 __all__ = ["FASTER", "IDLE", "LANE_LEFT", "LANE_RIGHT", "N_ACTIONS", "OBS_FEATURES", "SLOWER",
            "STATE_FEATURES", "MergeEnv", "kinematics_rows", "reward_terms", "vehicle_arrays"]
 
-OBS_FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
-STATE_FEATURES = ("presence", "is_cav", "x", "y", "vx", "vy", "cos_h", "sin_h")
+OBS_FEATURES, STATE_FEATURES = C.OBS_FEATURES, C.STATE_FEATURES
 
 
 class MergeEnv(AbstractEnv):

@@ -33,7 +33,7 @@ from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISO
                         TERMINATED, TRUNCATED)
 
 from . import config as C
-from .merge import OBS_FEATURES, STATE_FEATURES, MergeEnv
+from .config import OBS_FEATURES, STATE_FEATURES
 from .metrics import episode_metrics
 from .road import RoadSpec
 from .scene import Scene
@@ -160,6 +160,8 @@ class MergeTorchEnv(MergeEnvBase):
     def __init__(self, config: dict | None = None, device: str | torch.device = "cpu",
                  render_mode: str | None = None):
         super().__init__(device=device, batch_size=torch.Size([]))
+        from .merge import MergeEnv  # highway-env (and its matplotlib) only for this backend
+
         self.env = MergeEnv(config=config, render_mode=render_mode)
         self._configure(self.env.cfg, self.env.spec_road)
         self._rng = np.random.default_rng()

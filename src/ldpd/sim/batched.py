@@ -46,7 +46,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ldpd.envs import config as C
-from ldpd.envs.merge import STATE_FEATURES
+from ldpd.envs.config import STATE_FEATURES
 from ldpd.envs.metrics import (ABSENT, ELSEWHERE, ON_CONFLICT_LANE, ON_MERGE_LANE,
                                average_speed, episode_metrics, merge_pet_batch)
 from ldpd.envs.reward import agent_rewards, regional_rewards, side_lane

@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ldpd.envs import config as C
-from ldpd.envs.merge import OBS_FEATURES, STATE_FEATURES
+from ldpd.envs.config import OBS_FEATURES, STATE_FEATURES
 from ldpd.envs.scene import Scene
 from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISODE_KEYS,
                         N_ACTIONS, OBSERVATION, REGIONAL_REWARD, REWARD, STATE, TERMINATED,

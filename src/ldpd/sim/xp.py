@@ -12,28 +12,38 @@ module-level helpers here that take either kind of array.
 from __future__ import annotations
 
 import functools
+import sys
 
 import numpy as np
 
-try:  # torch is optional for the numpy path
-    import torch
-except ImportError:  # pragma: no cover
-    torch = None
+# torch is bound on first sight of a tensor, never imported here: a tensor exists only once
+# something has imported torch, and the numpy path (config checks, the CLI's errors) then starts
+# in a fraction of a second instead of paying torch's import.
+torch = None
+
+
+def is_torch(a) -> bool:
+    global torch
+    if torch is None:
+        torch = sys.modules.get("torch")
+        if torch is None:
+            return False
+    return isinstance(a, torch.Tensor)
 
 
 def ns(a):
     """The array namespace of ``a`` (numpy arrays and scalars -> numpy)."""
-    if torch is not None and isinstance(a, torch.Tensor):
+    if is_torch(a):
         return torch_ns(a.device, a.dtype if a.is_floating_point() else torch.float64)
     return np
 
 
-def is_torch(a) -> bool:
-    return torch is not None and isinstance(a, torch.Tensor)
-
-
 @functools.lru_cache(maxsize=16)
 def torch_ns(device, float_dtype=None) -> "TorchNS":
+    global torch
+    import torch as t
+
+    torch = t
     return TorchNS(torch.device(device), float_dtype or torch.float64)
 
 
@@ -50,6 +60,10 @@ class TorchNS:
         self.int64 = torch.int64
         self.int8 = torch.int8
         self.bool_ = torch.bool
+        # torch's own elementwise functions under numpy's names (round: half to even, as numpy)
+        for name in ("abs", "sqrt", "sin", "cos", "tan", "arctan", "arcsin", "exp", "log", "isnan",
+                     "isinf", "round", "hypot"):
+            setattr(self, name, getattr(torch, name))
 
     # ---- dtypes and construction
     def dt(self, dtype):
@@ -133,19 +147,6 @@ class TorchNS:
             hi = self._pair(a, hi)[1] if hi is not None else None
         return torch.clamp(a, lo, hi)
 
-    abs = staticmethod(torch.abs) if torch else None
-    sqrt = staticmethod(torch.sqrt) if torch else None
-    sin = staticmethod(torch.sin) if torch else None
-    cos = staticmethod(torch.cos) if torch else None
-    tan = staticmethod(torch.tan) if torch else None
-    arctan = staticmethod(torch.arctan) if torch else None
-    arcsin = staticmethod(torch.arcsin) if torch else None
-    exp = staticmethod(torch.exp) if torch else None
-    log = staticmethod(torch.log) if torch else None
-    isnan = staticmethod(torch.isnan) if torch else None
-    isinf = staticmethod(torch.isinf) if torch else None
-    round = staticmethod(torch.round) if torch else None  # half to even, as numpy
-    hypot = staticmethod(torch.hypot) if torch else None
 
     def mod(self, a, b):
         return torch.remainder(a, b)

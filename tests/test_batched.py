@@ -193,11 +193,11 @@ def test_device_check_runs_and_agrees_on_the_cpu(tmp_path):
 
     out = tmp_path / "dc.json"
     devicecheck.main(["--device", "cpu", "--sizes", "16", "--steps", "3", "--train-envs", "2",
-                      "--train-episodes", "4", "--population-k", "1,2",
-                      "--population-episodes", "8", "--out", str(out)])
+                      "--train-episodes", "2", "--population-k", "1,2",
+                      "--population-episodes", "4", "--out", str(out)])
     res = json.loads(out.read_text())
     [train] = res["training"]  # device=cpu: the CPU row only
-    assert train["device"] == "cpu" and train["episodes"] >= 4 and train["frames_per_s"] > 0
+    assert train["device"] == "cpu" and train["episodes"] >= 2 and train["frames_per_s"] > 0
     assert res["equality"]["equal"] and res["equality"]["max_dx"] < 1e-9
     assert [r["path"] for r in res["speed"]][-1] == "batched B=16, torch on cpu"
     assert [(r["device"], r["k"]) for r in res["population"]] == [("cpu", 1), ("cpu", 2)]

@@ -73,12 +73,16 @@ def test_smoke_run_writes_the_run_directory(runs, algo):
     assert len(list((d / "mcap").glob("*.mcap"))) >= 3 * 1 + 2  # eval points + final seeds
 
 
-def test_same_seed_same_eval_json(runs):
-    tmp, dirs = runs
-    again = train(tmp, "maa2c_again", "algo=maa2c", *HIGHWAY)
-    assert (again / "eval.json").read_text() == (dirs["maa2c"] / "eval.json").read_text()
-    other = train(tmp, "maa2c_seed1", "algo=maa2c", "seed=1", *HIGHWAY)
-    assert (other / "eval.json").read_text() != (dirs["maa2c"] / "eval.json").read_text()
+def test_same_seed_same_eval_json(tmp_path):
+    """Same seed, same run: eval.json and every metrics.csv figure but the clocks."""
+    def untimed(d):
+        return [{k: v for k, v in r.items() if not k.endswith("_s") and k != "sps"} for r in rows(d)]
+
+    one, again, other = (train(tmp_path, name, "train.episodes=3", SHORT, f"seed={seed}")
+                         for name, seed in (("one", 0), ("again", 0), ("other", 1)))
+    assert (again / "eval.json").read_text() == (one / "eval.json").read_text()
+    assert untimed(again) == untimed(one) and len(untimed(one)) == 2
+    assert (other / "eval.json").read_text() != (one / "eval.json").read_text()
 
 
 def test_resume_continues_metrics(tmp_path):
@@ -242,6 +246,8 @@ def test_checkpoint_in_the_lineages_episode_on_both_backends(runs):
         results[backend] = json.loads((out / "eval.json").read_text())
     h, b = results["highway"], results["batched"]
     assert h["remove_exited"] is b["remove_exited"] is False
+    # sampled (the default): a seed's draws depend on its seed and step only, so both agree
+    assert h["deterministic"] is b["deterministic"] is False
     # no CAV left: an episode without a crash runs to the horizon
     for out in (tmp / "lineage_end_highway", tmp / "lineage_end_batched"):
         eps = json.loads((out / "eval_episodes.json").read_text())
@@ -253,9 +259,10 @@ def test_checkpoint_in_the_lineages_episode_on_both_backends(runs):
     assert b["avg_speed"] == pytest.approx(h["avg_speed"], rel=1e-12)
 
 
-@pytest.mark.parametrize("deterministic", ["true", "false"])
-def test_checkpoint_scores_the_same_on_both_backends(runs, deterministic):
-    # argmax, and sampled (the default): a seed's draws depend on its seed and step only
+def test_checkpoint_scores_the_same_on_both_backends(runs):
+    """Argmax actions in the episode it was trained in (sampled actions, the default, are
+    checked in the lineage's episode just above)."""
+    deterministic = "true"
     tmp, dirs = runs
     results = {}
     for backend in ("highway", "batched"):

@@ -147,7 +147,6 @@ class TorchNS:
             hi = self._pair(a, hi)[1] if hi is not None else None
         return torch.clamp(a, lo, hi)
 
-
     def mod(self, a, b):
         return torch.remainder(a, b)
 

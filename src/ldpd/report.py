@@ -176,10 +176,9 @@ def evaluated_apart(cfg: dict, remove_exited: bool | None) -> str:
     """`` (evaluated with env.remove_exited=False)`` where an evaluation ran the env otherwise
     than its run (``cfg``) trained in (a checkpoint scored in the lineage's episode), else ""
     (also for an evaluation that did not record it: None)."""
-    v = remove_exited
-    if v is None or bool(v) == run_env_value(cfg, "remove_exited"):
+    if remove_exited is None or bool(remove_exited) == run_env_value(cfg, "remove_exited"):
         return ""
-    return f" (evaluated with env.remove_exited={bool(v)})"
+    return f" (evaluated with env.remove_exited={bool(remove_exited)})"
 
 
 def _again_run(run: dict, path: Path) -> dict:

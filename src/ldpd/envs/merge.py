@@ -33,7 +33,7 @@ from .spawn import draw_episode
 __all__ = ["FASTER", "IDLE", "LANE_LEFT", "LANE_RIGHT", "N_ACTIONS", "OBS_FEATURES", "SLOWER",
            "STATE_FEATURES", "MergeEnv", "kinematics_rows", "reward_terms", "vehicle_arrays"]
 
-OBS_FEATURES, STATE_FEATURES = C.OBS_FEATURES, C.STATE_FEATURES
+OBS_FEATURES, STATE_FEATURES = C.OBS_FEATURES, C.STATE_FEATURES  # used below, and re-exported
 
 
 class MergeEnv(AbstractEnv):

@@ -110,6 +110,27 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     for png in ("fig4_reward.png", "fig4_success.png"):
         assert (out / png).stat().st_size > 10_000
     assert not (out / "fig4_entropy.png").exists()  # no metrics.csv here has the column
+    # every run of a cell, one panel per protocol, where a cell has more than one method
+    assert (out / "curves_s1_easy_reward.png").stat().st_size > 10_000
+    assert "![curves_s1_easy_reward](curves_s1_easy_reward.png)" in text
+
+
+def test_fig4_draws_todays_protocol_and_variants_apart():
+    from ldpd.report import fig4_protocol, in_fig4, split_method
+
+    assert in_fig4("maa2c") and in_fig4("ldpd[teaching.execute=student,teacher.expert.time_gap=0.6]")
+    assert not in_fig4("maa2c[env.remove_exited=True]")  # another protocol
+    assert not in_fig4("maa2c[algo.reward_type=global]")  # a baseline switch: a variant
+    assert not in_fig4("ldpd[teaching.execute=student,eval.deterministic=True]")
+    assert not in_fig4("maa2c (evaluated with env.remove_exited=False)")
+    assert split_method("maa2c[env.speed_limit=20.0,algo.reward_type=global,train.episodes=5000]") \
+        == ("maa2c[algo.reward_type=global]", "env.speed_limit=20.0,train.episodes=5000")
+    assert split_method("ldpd") == ("ldpd", "")
+    # a report of runs that all share another protocol (one smoke reproduction) draws theirs
+    smoke = [{"method": "ldpd[teaching.episodes=3,env.num_envs=2]"}, {"method": "maa2c[env.num_envs=2]"}]
+    assert fig4_protocol(smoke) == "env.num_envs=2"
+    assert fig4_protocol(smoke + [{"method": "maa2c"}]) == ""
+    assert in_fig4(smoke[0]["method"], "env.num_envs=2") and not in_fig4(smoke[0]["method"])
 
 
 def test_re_evaluation_is_its_own_row_without_a_curve(tmp_path):

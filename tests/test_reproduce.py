@@ -33,7 +33,9 @@ def test_smoke_reproduction_runs_skips_and_reports(tmp_path):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     report = (out / "REPORT.md").read_text()
-    assert "| easy | Ours (ldpd) | " in report and "(n=1) / 80.44" in report
+    # the smoke budget's teaching length and env count name the row; the paper's row is missing
+    assert "| easy | ldpd[teaching.episodes=3,env.num_envs=2] | " in report
+    assert "(n=1) / 80.44" in report and "| easy | Ours (ldpd) | missing / 80.44" in report
     assert "| 1 | Teacher (driver=expert) | " in report and "missing / 82%" in report
     assert (out / "fig4_reward.png").exists() and (out / "commands.txt").exists()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)

@@ -439,63 +439,178 @@ def _smooth(y: np.ndarray, window: int) -> np.ndarray:
     return (c[1:] - c[np.maximum(np.arange(1, y.size + 1) - window, 0)]) / n
 
 
+#: variant keys that set the protocol every method of a comparison shares (the env, the
+#: evaluation, the update schedule, the budget); other keys make a variant of the method
+PROTOCOL_KEYS = ("env.", "eval.", "train.")
+#: variant keys that make a run another configuration of LDPD (its teacher and teaching), not
+#: another method: such runs stand for LDPD in Fig. 4
+METHOD_KEYS = ("teaching.", "teacher.", "safety.")
+
+
+def split_method(method: str) -> tuple[str, str]:
+    """``method`` (``name[key=value,...]``) as (the method and its own settings, the
+    protocol's settings): ``("maa2c[algo.reward_type=global]", "env.remove_exited=True")``."""
+    if "[" not in method or "(" in method:
+        return method, ""
+    name, inner = method[:method.index("[")], method[method.index("[") + 1:method.rindex("]")]
+    own, proto = [], []
+    for item in inner.split(","):
+        (proto if item.startswith(PROTOCOL_KEYS) else own).append(item)
+    return (f"{name}[{','.join(own)}]" if own else name), ",".join(proto)
+
+
+def in_fig4(method: str, protocol: str = "") -> bool:
+    """Whether a run named ``method`` is one of Fig. 4's methods in ``protocol`` (today's:
+    ""): no variant but the protocol's, or LDPD settings only (``METHOD_KEYS``). A run in
+    another env, evaluation, schedule or budget, or with another baseline setting, is drawn
+    with its cell's variants."""
+    if "(" in method:  # evaluated apart: no curve of its own
+        return False
+    own, proto = split_method(method)
+    if proto != protocol:
+        return False
+    if "[" not in own:
+        return True
+    return all(i.startswith(METHOD_KEYS) for i in own[own.index("[") + 1:-1].split(","))
+
+
+def fig4_protocol(runs) -> str:
+    """The protocol Fig. 4 draws: today's where any run has it, else the one most runs share
+    (a report of one smoke reproduction: its own)."""
+    count: dict[str, int] = {}
+    for r in runs:
+        proto = split_method(r["method"])[1]
+        count[proto] = count.get(proto, 0) + 1
+    if not count or "" in count:
+        return ""
+    return max(sorted(count), key=lambda k: count[k])
+
+
+def _panel(ax, train, key: str, window: int, colour, handles) -> None:
+    """One cell's curves: per method the mean over seeds of each seed's smoothed curve
+    (interpolated onto one grid) and its 95% band; ``handles`` collects the legend."""
+    import matplotlib.ticker
+
+    for m in sorted({r["method"] for r in train}):
+        rs = [r for r in train if r["method"] == m]
+        xs = [np.array([float(row["episode"]) for row in r["curve"]]) for r in rs]
+        ys = [np.array([float(row[key]) if row.get(key) not in (None, "") else np.nan
+                        for row in r["curve"]]) for r in rs]
+        end = min(x[-1] for x in xs)
+        grid = np.linspace(0, end, max(2, min(len(x) for x in xs)))
+        stack = np.stack([np.interp(grid, x, _smooth(y, window)) for x, y in zip(xs, ys)])
+        mean = stack.mean(0)
+        (line,) = ax.plot(grid, mean, color=colour[m])
+        handles.setdefault(m, (line, []))[1].append(len(rs))
+        if len(rs) > 1:
+            n = len(rs)
+            half = _T95[n - 2] * stack.std(0, ddof=1) / math.sqrt(n)
+            ax.fill_between(grid, mean - half, mean + half, alpha=0.12, color=colour[m])
+    if train:
+        ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(
+            lambda v, _: f"{v / 1000:.0f}k" if v else "0"))
+    ax.set_xlabel(f"training episode (mean of the last {window} points)")
+    ax.set_ylabel(key.replace("_", " "))
+    if not train:
+        ax.text(0.5, 0.5, "missing", ha="center", va="center", transform=ax.transAxes)
+
+
+def _colours(methods):
+    import matplotlib.pyplot as plt
+
+    cmap = plt.get_cmap("tab20" if len(methods) > 10 else "tab10")
+    return {m: cmap(k % cmap.N) for k, m in enumerate(sorted(methods))}  # one per method
+
+
+def _with_curve(runs, key: str) -> list[dict]:
+    return [r for r in runs if r["kind"] == "train" and r.get("curve") and key in r["curve"][0]]
+
+
+def _key_name(key: str) -> str:
+    return key.replace("eval_", "").replace("_rate", "")
+
+
 def curves(runs, out: Path, key: str = "eval_reward", window: int = 10) -> Path | None:
     """Fig. 4: six panels (scenario x density), ``key`` against the training episode per
-    method, mean and 95% band over seeds (each seed's curve smoothed over ``window``
-    evaluation points, then interpolated onto one grid)."""
+    method in one protocol (``fig4_protocol``, ``in_fig4``), mean and 95% band over seeds (each seed's
+    curve smoothed over ``window`` evaluation points, then interpolated onto one grid)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    import matplotlib.ticker  # noqa: F401  (matplotlib.ticker below)
 
-    train = [r for r in runs if r["kind"] == "train" and r.get("curve")
-             and key in r["curve"][0]]
+    train = _with_curve(runs, key)
+    protocol = fig4_protocol(train)
+    train = [r for r in train if in_fig4(r["method"], protocol)]
     if not train:
         return None
-    methods = sorted({r["method"] for r in train})
-    colours = plt.get_cmap("tab20" if len(methods) > 10 else "tab10")
-    colour = {m: colours(k % colours.N) for k, m in enumerate(methods)}  # one per method
-    legend_rows = -(-len(methods) // 2)
-    fig, axes = plt.subplots(2, 3, figsize=(15, 8 + 0.22 * legend_rows), sharex=False)
+    colour = _colours({r["method"] for r in train})
+    rows = len(colour)
+    fig, axes = plt.subplots(2, 3, figsize=(15, 8 + 0.22 * rows), sharex=False)
     handles: dict = {}
     for i, s in enumerate(SCENARIOS):
         for j, d in enumerate(DENSITIES):
-            ax = axes[i][j]
-            sel = _select(train, scenario=s, density=d)
-            for m in sorted({r["method"] for r in sel}):
-                rs = [r for r in sel if r["method"] == m]
-                xs = [np.array([float(row["episode"]) for row in r["curve"]]) for r in rs]
-                ys = [np.array([float(row[key]) if row.get(key) not in (None, "") else np.nan
-                                for row in r["curve"]]) for r in rs]
-                end = min(x[-1] for x in xs)
-                grid = np.linspace(0, end, max(2, min(len(x) for x in xs)))
-                stack = np.stack([np.interp(grid, x, _smooth(y, window)) for x, y in zip(xs, ys)])
-                mean = stack.mean(0)
-                (line,) = ax.plot(grid, mean, color=colour[m])
-                handles.setdefault(m, (line, []))[1].append(len(rs))
-                if len(rs) > 1:
-                    n = len(rs)
-                    half = _T95[n - 2] * stack.std(0, ddof=1) / math.sqrt(n)
-                    ax.fill_between(grid, mean - half, mean + half, alpha=0.12,
-                                    color=colour[m])
-            ax.set_title(f"scenario {s}, {d}")
-            if sel:
-                ax.xaxis.set_major_formatter(matplotlib.ticker.FuncFormatter(
-                    lambda v, _: f"{v / 1000:.0f}k" if v else "0"))
-            ax.set_xlabel(f"training episode (mean of the last {window} points)")
-            ax.set_ylabel(key.replace("_", " "))
-            if not sel:
-                ax.text(0.5, 0.5, "missing", ha="center", va="center", transform=ax.transAxes)
-    # one legend for all panels, below them (seeds per panel where a method has runs)
+            _panel(axes[i][j], _select(train, scenario=s, density=d), key, window, colour,
+                   handles)
+            axes[i][j].set_title(f"scenario {s}, {d}")
+    if protocol:
+        fig.suptitle(f"protocol: {protocol.replace(',', ', ')}", fontsize=10)
+    # one legend for all panels, below them, one method a line (LDPD's settings are long)
     labels = [f"{m} (n={'/'.join(map(str, ns))})" for m, (_, ns) in handles.items()]
-    fig.legend([h for h, _ in handles.values()], labels, loc="lower center", ncol=2,
+    fig.legend([h for h, _ in handles.values()], labels, loc="lower center", ncol=1,
                fontsize=8, frameon=False)
-    fig.tight_layout(rect=(0, 0.22 * legend_rows / (8 + 0.22 * legend_rows) + 0.01, 1, 1))
-    path = out / f"fig4_{key.replace('eval_', '').replace('_rate', '')}.png"
+    fig.tight_layout(rect=(0, 0.22 * rows / (8 + 0.22 * rows) + 0.01, 1, 1))
+    path = out / f"fig4_{_key_name(key)}.png"
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return path
+
+
+def variant_curves(runs, out: Path, key: str = "eval_reward", window: int = 10) -> list[Path]:
+    """Per cell with more than one method: every training run's curve there, one panel per
+    protocol (``split_method``: the env, evaluation, schedule and budget the runs shared), the
+    methods and their variants (teaching settings, baseline switches) inside it; one figure
+    a cell (``curves_s{scenario}_{density}_{key}.png``)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    train = _with_curve(runs, key)
+    for s in SCENARIOS:
+        for d in DENSITIES:
+            sel = _select(train, scenario=s, density=d)
+            if len({r["method"] for r in sel}) < 2:
+                continue
+            groups: dict[str, list[dict]] = {}
+            for r in sel:
+                own, proto = split_method(r["method"])
+                groups.setdefault(proto, []).append({**r, "method": own})
+            order = sorted(groups, key=lambda g: (g != "", g))  # today's protocol first
+            cols = min(3, len(order))
+            nrows = -(-len(order) // cols)
+            fig, axes = plt.subplots(nrows, cols, figsize=(6 * cols, 5.2 * nrows),
+                                     squeeze=False)
+            colour = _colours({r["method"] for g in groups.values() for r in g})
+            for k, g in enumerate(order):
+                ax = axes[k // cols][k % cols]
+                handles: dict = {}
+                _panel(ax, groups[g], key, window, colour, handles)
+                ax.set_title("today's protocol" if not g else g.replace(",", ", "),
+                             fontsize=9, wrap=True)
+                ax.legend([h for h, _ in handles.values()],
+                          [f"{m} (n={ns[0]})" for m, (_, ns) in handles.items()],
+                          fontsize=6, loc="best", framealpha=0.6)
+            for k in range(len(order), nrows * cols):
+                axes[k // cols][k % cols].axis("off")
+            fig.suptitle(f"scenario {s}, {d}: every training run, one panel per protocol")
+            fig.tight_layout()
+            path = out / f"curves_s{s}_{d}_{_key_name(key)}.png"
+            fig.savefig(path, dpi=90)
+            plt.close(fig)
+            paths.append(path)
+    return paths
 
 
 def early_and_final(runs) -> tuple[list[str], list[dict]]:
@@ -568,6 +683,14 @@ def report(paths, out: Path) -> Path:
         p = curves(runs, out, key)
         if p is not None:
             parts += [f"![{key}]({p.name})", ""]
+    variants = [p for key in ("eval_reward", "success_rate") for p in variant_curves(runs, out, key)]
+    if variants:
+        parts += ["## Every run of a cell: the variants and ablations", "",
+                  "Fig. 4 above shows each method in today's protocol (LDPD with any of its "
+                  "teaching settings). Here every training run of a cell is drawn: one panel per "
+                  "protocol (the env, evaluation, schedule and budget its runs shared, as Table II "
+                  "names them), its methods and their variants inside.", ""]
+        parts += [f"![{p.stem}]({p.name})\n" for p in sorted(variants)]
     parts += ["## Runs", "", "| directory | method | scenario | density | seed |",
               "|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["kind"], r["method"], r["scenario"], r["density"],

@@ -94,6 +94,14 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     assert ("maa2c[algo.reward_type=global,algo.action_masking=False] | 66.00 (n=1) / 67.52"
             in text)
     assert "maa2c[eval.deterministic=True] | 88.00 (n=1) / 67.52" in text
+    # the main tables hold today's protocol (LDPD with its teaching settings too); the rest is
+    # in the same tables under "Every run"
+    main, every = text.split("## Every run: all protocols and variants")
+    assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in main
+    assert "driver=expert[teacher.expert.time_gap=0.6]" in main  # the expert's settings, today's env
+    for other in ("maa2c[env.speed_limit=20.0", "maa2c[env.num_envs=1]", "maa2c[train.episodes=5000]",
+                  "maa2c[algo.reward_type=global", "maa2c[eval.deterministic=True]"):
+        assert other not in main and other in every, other
     assert "| 1 | Teacher (driver=expert) | 96% (n=1) / 98% | missing / 82% |" in text
     assert ("| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6]) | "
             "50% (n=1) / 98% |") in text

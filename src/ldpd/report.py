@@ -486,6 +486,14 @@ def fig4_protocol(runs) -> str:
     return max(sorted(count), key=lambda k: count[k])
 
 
+def in_main(run: dict, protocol: str) -> bool:
+    """Whether a run's rows go in the main tables (``protocol``'s, as Fig. 4): a training run
+    or a checkpoint's evaluation by ``in_fig4``; a driver also in today's env (a driver has no
+    schedule or budget, so a smoke reproduction's teacher is its teacher)."""
+    m = run["method"]
+    return in_fig4(m, protocol) or (m.startswith("driver_") and in_fig4(m, ""))
+
+
 def _panel(ax, train, key: str, window: int, colour, handles) -> None:
     """One cell's curves: per method the mean over seeds of each seed's smoothed curve
     (interpolated onto one grid) and its 95% band; ``handles`` collects the legend."""
@@ -664,7 +672,15 @@ def report(paths, out: Path) -> Path:
              f"{sum(r['kind'] == 'duplicate' for r in runs)} repeats of a run (not counted). Each cell: this "
              "platform's mean ± the 95% interval over seeds (n = seeds), then / the paper's "
              "number. `missing`: no run for that cell.", ""]
-    for name, title, fn in (("table1", "Table I: success rate", table1),
+    protocol = fig4_protocol([r for r in runs if r["kind"] == "train"])
+    main = [r for r in runs if in_main(r, protocol)]
+    parts += [f"The tables and Fig. 4 hold the runs of one protocol ("
+              f"{'today' + chr(39) + 's env and evaluation' if not protocol else protocol}; "
+              "LDPD with any of its teaching settings). Every other run (an earlier env, argmax "
+              "evaluation, another schedule or budget, a baseline's switch) is in the same tables "
+              "under *Every run* below, named by what it changed. The CSV files hold every run.",
+              ""]
+    tables = (("table1", "Table I: success rate", table1),
                             ("table2", "Table II: evaluation reward, collision rate, average "
                                        "speed (m/s), average PET (s). PET here is the "
                                        "post-encroachment time in seconds at the merge conflict "
@@ -673,9 +689,10 @@ def report(paths, out: Path) -> Path:
                                        "that column is not comparable", table2),
                             ("table3", "Table III: teacher and students, success rate", table3),
                             ("table4", "Tables IV-V: cross-density tests (LDPD)", table4),
-                            ("early", "Early exploration and final performance", early_and_final)):
-        lines, rows = fn(runs)
-        write_csv(out / f"{name}.csv", rows)
+                            ("early", "Early exploration and final performance", early_and_final))
+    for name, title, fn in tables:
+        lines, _ = fn(main)
+        write_csv(out / f"{name}.csv", fn(runs)[1])
         parts += [f"## {title}", "", *lines, ""]
     # Fig. 4's reward and success, then on the same panels two diagnostics: the evaluation
     # speed and the students' policy entropy (a collapse at the end of teaching shows there)
@@ -691,6 +708,9 @@ def report(paths, out: Path) -> Path:
                   "protocol (the env, evaluation, schedule and budget its runs shared, as Table II "
                   "names them), its methods and their variants inside.", ""]
         parts += [f"![{p.stem}]({p.name})\n" for p in sorted(variants)]
+    parts += ["## Every run: all protocols and variants", ""]
+    for name, title, fn in tables:
+        parts += [f"### {title.split(':')[0]}: every run", "", *fn(runs)[0], ""]
     parts += ["## Runs", "", "| directory | method | scenario | density | seed |",
               "|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["kind"], r["method"], r["scenario"], r["density"],

@@ -1,6 +1,6 @@
 hydra:
   run:
-    dir: results/drivers/dilu_lineage_end_s1_hard
+    dir: results/drivers/dilu_lineage_end_s2_hard
   sweep:
     dir: multirun/${now:%Y-%m-%d}/${now:%H-%M-%S}
     subdir: ${hydra.job.num}_${algo.name}_s${scenario}_${density}_seed${seed}
@@ -110,11 +110,11 @@ hydra:
   output_subdir: .hydra
   overrides:
     hydra:
-    - hydra.run.dir=results/drivers/dilu_lineage_end_s1_hard
+    - hydra.run.dir=results/drivers/dilu_lineage_end_s2_hard
     - hydra.mode=RUN
     task:
     - driver=dilu
-    - scenario=1
+    - scenario=2
     - density=hard
     - record.enabled=false
     - env.speed_limit=30
@@ -122,7 +122,7 @@ hydra:
   job:
     name: evaluate
     chdir: null
-    override_dirname: density=hard,driver=dilu,env.remove_exited=false,env.speed_limit=30,record.enabled=false,scenario=1
+    override_dirname: density=hard,driver=dilu,env.remove_exited=false,env.speed_limit=30,record.enabled=false,scenario=2
     id: ???
     num: ???
     config_name: config
@@ -149,7 +149,7 @@ hydra:
     - path: ''
       schema: structured
       provider: schema
-    output_dir: /work/main/results/drivers/dilu_lineage_end_s1_hard
+    output_dir: /work/main/results/drivers/dilu_lineage_end_s2_hard
     choices:
       experiment: paper
       logger: csv

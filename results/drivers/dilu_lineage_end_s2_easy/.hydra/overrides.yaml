@@ -1,0 +1,6 @@
+- driver=dilu
+- scenario=2
+- density=easy
+- record.enabled=false
+- env.speed_limit=30
+- env.remove_exited=false

@@ -674,26 +674,25 @@ def report(paths, out: Path) -> Path:
              "number. `missing`: no run for that cell.", ""]
     protocol = fig4_protocol([r for r in runs if r["kind"] == "train"])
     main = [r for r in runs if in_main(r, protocol)]
-    parts += [f"The tables and Fig. 4 hold the runs of one protocol ("
-              f"{'today' + chr(39) + 's env and evaluation' if not protocol else protocol}; "
-              "LDPD with any of its teaching settings). Every other run (an earlier env, argmax "
-              "evaluation, another schedule or budget, a baseline's switch) is in the same tables "
-              "under *Every run* below, named by what it changed. The CSV files hold every run.",
-              ""]
+    scope = protocol or "today's env and evaluation"
+    parts += [f"The tables and Fig. 4 hold the runs of one protocol ({scope}; LDPD with any of "
+              "its teaching settings). Every other run (an earlier env, argmax evaluation, "
+              "another schedule or budget, a baseline's switch) is in the same tables under "
+              "*Every run* below, named by what it changed. The CSV files hold every run.", ""]
     tables = (("table1", "Table I: success rate", table1),
-                            ("table2", "Table II: evaluation reward, collision rate, average "
-                                       "speed (m/s), average PET (s). PET here is the "
-                                       "post-encroachment time in seconds at the merge conflict "
-                                       "zone; the paper's values come from its lineage's proxy "
-                                       "(decision steps between two vehicles within 5 m), so "
-                                       "that column is not comparable", table2),
-                            ("table3", "Table III: teacher and students, success rate", table3),
-                            ("table4", "Tables IV-V: cross-density tests (LDPD)", table4),
-                            ("early", "Early exploration and final performance", early_and_final))
+              ("table2", "Table II: evaluation reward, collision rate, average speed (m/s), "
+                         "average PET (s). PET here is the post-encroachment time in seconds at "
+                         "the merge conflict zone; the paper's values come from its lineage's "
+                         "proxy (decision steps between two vehicles within 5 m), so that column "
+                         "is not comparable", table2),
+              ("table3", "Table III: teacher and students, success rate", table3),
+              ("table4", "Tables IV-V: cross-density tests (LDPD)", table4),
+              ("early", "Early exploration and final performance", early_and_final))
+    every = {}
     for name, title, fn in tables:
-        lines, _ = fn(main)
-        write_csv(out / f"{name}.csv", fn(runs)[1])
-        parts += [f"## {title}", "", *lines, ""]
+        every[name] = fn(runs)
+        write_csv(out / f"{name}.csv", every[name][1])
+        parts += [f"## {title}", "", *fn(main)[0], ""]
     # Fig. 4's reward and success, then on the same panels two diagnostics: the evaluation
     # speed and the students' policy entropy (a collapse at the end of teaching shows there)
     for key in ("eval_reward", "success_rate", "avg_speed", "entropy"):
@@ -709,8 +708,8 @@ def report(paths, out: Path) -> Path:
                   "names them), its methods and their variants inside.", ""]
         parts += [f"![{p.stem}]({p.name})\n" for p in sorted(variants)]
     parts += ["## Every run: all protocols and variants", ""]
-    for name, title, fn in tables:
-        parts += [f"### {title.split(':')[0]}: every run", "", *fn(runs)[0], ""]
+    for name, title, _ in tables:
+        parts += [f"### {title.split(':')[0]}: every run", "", *every[name][0], ""]
     parts += ["## Runs", "", "| directory | method | scenario | density | seed |",
               "|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["kind"], r["method"], r["scenario"], r["density"],

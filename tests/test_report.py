@@ -121,6 +121,10 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     # every run of a cell, one panel per protocol, where a cell has more than one method
     assert (out / "curves_s1_easy_reward.png").stat().st_size > 10_000
     assert "![curves_s1_easy_reward](curves_s1_easy_reward.png)" in text
+    # Fig. 4 draws only its protocol's runs: one no run has draws nothing
+    from ldpd.report import curves, load_runs
+    assert curves(load_runs([tmp_path / "runs"]), tmp_path, protocol="env.num_envs=9") is None
+    assert curves(load_runs([tmp_path / "runs"]), tmp_path, protocol="env.num_envs=1") is not None
 
 
 def test_fig4_draws_todays_protocol_and_variants_apart():
@@ -134,6 +138,10 @@ def test_fig4_draws_todays_protocol_and_variants_apart():
     assert split_method("maa2c[env.speed_limit=20.0,algo.reward_type=global,train.episodes=5000]") \
         == ("maa2c[algo.reward_type=global]", "env.speed_limit=20.0,train.episodes=5000")
     assert split_method("ldpd") == ("ldpd", "")
+    # a list value keeps its commas (an env.overrides list): items split only before a key
+    assert split_method("maa2c[env.lanes=[1,2],algo.reward_type=global]") \
+        == ("maa2c[algo.reward_type=global]", "env.lanes=[1,2]")
+    assert in_fig4("ldpd[safety.weights=[1,1,0.5],teaching.execute=student]")
     # a report of runs that all share another protocol (one smoke reproduction) draws theirs
     smoke = [{"method": "ldpd[teaching.episodes=3,env.num_envs=2]"}, {"method": "maa2c[env.num_envs=2]"}]
     assert fig4_protocol(smoke) == "env.num_envs=2"

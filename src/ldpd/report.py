@@ -30,6 +30,7 @@ import csv
 import functools
 import json
 import math
+import re
 import sys
 from pathlib import Path
 
@@ -447,15 +448,27 @@ PROTOCOL_KEYS = ("env.", "eval.", "train.")
 METHOD_KEYS = ("teaching.", "teacher.", "safety.")
 
 
+#: a variant's items are ``key=value`` joined by commas; a value may hold commas itself (a
+#: list override), so an item starts only where a dotted key and its "=" follow the comma
+_ITEM = re.compile(r",(?=[A-Za-z_][\w]*\.[\w.]+=)")
+
+
+def _items(method: str) -> list[str]:
+    """The ``key=value`` items of ``name[...]`` ([] for a plain name)."""
+    if "[" not in method:
+        return []
+    return _ITEM.split(method[method.index("[") + 1:method.rindex("]")])
+
+
 def split_method(method: str) -> tuple[str, str]:
     """``method`` (``name[key=value,...]``) as (the method and its own settings, the
     protocol's settings): ``("maa2c[algo.reward_type=global]", "env.remove_exited=True")``."""
     if "[" not in method or "(" in method:
         return method, ""
-    name, inner = method[:method.index("[")], method[method.index("[") + 1:method.rindex("]")]
     own, proto = [], []
-    for item in inner.split(","):
+    for item in _items(method):
         (proto if item.startswith(PROTOCOL_KEYS) else own).append(item)
+    name = method[:method.index("[")]
     return (f"{name}[{','.join(own)}]" if own else name), ",".join(proto)
 
 
@@ -467,11 +480,7 @@ def in_fig4(method: str, protocol: str = "") -> bool:
     if "(" in method:  # evaluated apart: no curve of its own
         return False
     own, proto = split_method(method)
-    if proto != protocol:
-        return False
-    if "[" not in own:
-        return True
-    return all(i.startswith(METHOD_KEYS) for i in own[own.index("[") + 1:-1].split(","))
+    return proto == protocol and all(i.startswith(METHOD_KEYS) for i in _items(own))
 
 
 def fig4_protocol(runs) -> str:
@@ -538,7 +547,8 @@ def _key_name(key: str) -> str:
     return key.replace("eval_", "").replace("_rate", "")
 
 
-def curves(runs, out: Path, key: str = "eval_reward", window: int = 10) -> Path | None:
+def curves(runs, out: Path, key: str = "eval_reward", window: int = 10,
+           protocol: str | None = None) -> Path | None:
     """Fig. 4: six panels (scenario x density), ``key`` against the training episode per
     method in one protocol (``fig4_protocol``, ``in_fig4``), mean and 95% band over seeds (each seed's
     curve smoothed over ``window`` evaluation points, then interpolated onto one grid)."""
@@ -547,9 +557,9 @@ def curves(runs, out: Path, key: str = "eval_reward", window: int = 10) -> Path 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    train = _with_curve(runs, key)
-    protocol = fig4_protocol(train)
-    train = [r for r in train if in_fig4(r["method"], protocol)]
+    if protocol is None:  # the report's tables pass theirs, so tables and figures agree
+        protocol = fig4_protocol([r for r in runs if r["kind"] == "train"])
+    train = [r for r in _with_curve(runs, key) if in_fig4(r["method"], protocol)]
     if not train:
         return None
     colour = _colours({r["method"] for r in train})
@@ -696,14 +706,14 @@ def report(paths, out: Path) -> Path:
     # Fig. 4's reward and success, then on the same panels two diagnostics: the evaluation
     # speed and the students' policy entropy (a collapse at the end of teaching shows there)
     for key in ("eval_reward", "success_rate", "avg_speed", "entropy"):
-        p = curves(runs, out, key)
+        p = curves(runs, out, key, protocol=protocol)
         if p is not None:
             parts += [f"![{key}]({p.name})", ""]
     variants = [p for key in ("eval_reward", "success_rate") for p in variant_curves(runs, out, key)]
     if variants:
         parts += ["## Every run of a cell: the variants and ablations", "",
-                  "Fig. 4 above shows each method in today's protocol (LDPD with any of its "
-                  "teaching settings). Here every training run of a cell is drawn: one panel per "
+                  f"Fig. 4 above shows each method in one protocol ({scope}; LDPD with any "
+                  "of its teaching settings). Here every training run of a cell is drawn: one panel per "
                   "protocol (the env, evaluation, schedule and budget its runs shared, as Table II "
                   "names them), its methods and their variants inside.", ""]
         parts += [f"![{p.stem}]({p.name})\n" for p in sorted(variants)]

@@ -97,6 +97,7 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     # the main tables hold today's protocol (LDPD with its teaching settings too); the rest is
     # in the same tables under "Every run"
     main, every = text.split("## Every run: all protocols and variants")
+    main = main.split("## Every run of a cell")[0]  # the tables, not the variants' figures
     assert "ldpd[teaching.execute=student] | 99.00 (n=1) / 80.44" in main
     assert "driver=expert[teacher.expert.time_gap=0.6]" in main  # the expert's settings, today's env
     for other in ("maa2c[env.speed_limit=20.0", "maa2c[env.num_envs=1]", "maa2c[train.episodes=5000]",
@@ -147,6 +148,43 @@ def test_fig4_draws_todays_protocol_and_variants_apart():
     assert fig4_protocol(smoke) == "env.num_envs=2"
     assert fig4_protocol(smoke + [{"method": "maa2c"}]) == ""
     assert in_fig4(smoke[0]["method"], "env.num_envs=2") and not in_fig4(smoke[0]["method"])
+
+
+def test_ablations_at_a_shorter_budget_sit_next_to_todays_first_episodes(tmp_path):
+    """An ablation arm (5 000 episodes, lambda0 = 1) is compared with the same cell's
+    paper-budget runs over their first 5 000 episodes: window means per seed, then the
+    mean and 95% interval over seeds."""
+    from ldpd.report import ablations, load_runs
+
+    hard = {"density": "hard", "train": {"update_schedule": "batch", "episodes": 20000}}
+    for k, s in enumerate((0, 2000, 2021)):
+        # control: points at 0, 2 000, 4 000, 5 000 (in the window) and 6 000, 20 000 (not)
+        _run(tmp_path / "runs", f"ldpd_{s}", "ldpd", s, 30.0, 0.9, **hard,
+             curve=[(0, -50.0), (2000, -20.0 + k), (4000, 0.0), (5000, 10.0), (6000, 99.0),
+                    (20000, 30.0)])
+        _run(tmp_path / "runs", f"maa2c_{s}", "maa2c", s, 5.0, 0.5, **hard,
+             curve=[(0, -50.0), (2000, -40.0), (4000, -30.0), (5000, -10.0), (20000, 5.0)])
+        _run(tmp_path / "runs", f"lambda1_{s}", "ldpd", s, 12.0, 0.7, density="hard",
+             train={"update_schedule": "batch", "episodes": 5000},
+             teaching={"execute": "teacher", "lambda0": 1.0},
+             curve=[(0, -50.0), (2000, -30.0), (4000, -10.0), (5000, 12.0)])
+    lines, rows = ablations(load_runs([tmp_path / "runs"]), tmp_path)
+    by = {(r["method"], r["group"]): r for r in rows}
+    assert set(by) == {("ldpd[teaching.lambda0=1.0]", "ablation"), ("ldpd", "control"),
+                       ("maa2c", "control")}
+    ctrl = by[("ldpd", "control")]
+    # 0-2 000: points 0 and 2 000 -> seeds -35, -34.5, -34; 2 000-4 000: the 4 000 point only
+    assert ctrl["reward_0_2000_mean"] == pytest.approx(-34.5)
+    assert ctrl["reward_0_2000_ci95"] == pytest.approx(4.303 * 0.5 / 3 ** 0.5)
+    assert ctrl["reward_2000_4000_mean"] == 0.0
+    assert ctrl["reward_4000_5000_mean"] == 10.0  # the 6 000 point is past the budget
+    arm = by[("ldpd[teaching.lambda0=1.0]", "ablation")]
+    assert arm["reward_0_4000_mean"] == pytest.approx(-30.0) and arm["budget"] == 5000
+    assert by[("maa2c", "control")]["reward_0_4000_mean"] == pytest.approx(-40.0)
+    assert lines[0] == "### Scenario 1, hard: episodes 0-5 000"
+    assert (tmp_path / "ablation_s1_hard_5000_reward.png").stat().st_size > 0
+    # a cell with no run at a shorter budget has no ablation section
+    assert ablations(load_runs([tmp_path / "runs" / "ldpd_0"]), tmp_path) == ([], [])
 
 
 def test_re_evaluation_is_its_own_row_without_a_curve(tmp_path):

@@ -657,6 +657,102 @@ def early_and_final(runs) -> tuple[list[str], list[dict]]:
     return lines, rows
 
 
+#: the windows of the ablation table, in training episodes: the paper's teaching phase, the
+#: 2 000 after it, the paper's early exploration (0-4 000); the budget's last 1 000 is added
+ABLATION_WINDOWS = ((0, 2000), (2000, 4000), (0, 4000))
+_BUDGET = re.compile(r"^train\.episodes=(\d+)$")
+
+
+def _window_mean(curve, lo: int, hi: int, key: str = "eval_reward") -> float:
+    """Mean of ``key`` over the evaluation points of episodes lo < e <= hi (0 <= e for lo = 0)."""
+    vals = [float(row[key]) for row in curve if row.get(key) not in (None, "")
+            and (lo < float(row["episode"]) or lo == 0) and float(row["episode"]) <= hi]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def ablation_sets(runs) -> list[dict]:
+    """Per cell and shorter budget N (a protocol that differs from today's only by
+    ``train.episodes=N``): the runs at that budget (the ablation arms) and today's runs of the
+    cell (the controls: the paper-budget runs, whose first N episodes are what a run of budget
+    N trains: nothing in training reads the budget). Each run named by its own settings."""
+    train = [r for r in runs if r["kind"] == "train" and r.get("curve")]
+    out = []
+    for s in SCENARIOS:
+        for d in DENSITIES:
+            sel = _select(train, scenario=s, density=d)
+            split = [(r, *split_method(r["method"])) for r in sel]
+            budgets = sorted({int(_BUDGET.match(p).group(1)) for _, _, p in split
+                              if _BUDGET.match(p)})
+            for n in budgets:
+                arms = [{**r, "method": own} for r, own, p in split if p == f"train.episodes={n}"]
+                ctrl = [{**r, "method": own, "curve": [row for row in r["curve"]
+                                                       if float(row["episode"]) <= n]}
+                        for r, own, p in split if p == ""]
+                if arms and ctrl:
+                    out.append({"scenario": s, "density": d, "budget": n, "arms": arms,
+                                "controls": ctrl})
+    return out
+
+
+def ablations(runs, out: Path, window: int = 10) -> tuple[list[str], list[dict]]:
+    """Issue 13's ablations: per ``ablation_sets`` entry, a table of the mean evaluation
+    reward (and success) per method over ``ABLATION_WINDOWS`` and the budget's last 1 000
+    episodes, mean and 95% interval over seeds, arms next to the controls, and the curves of
+    both on one panel up to the budget (``ablation_s{s}_{d}_{budget}_{reward,success}.png``)."""
+    lines, rows = [], []
+    for a in ablation_sets(runs):
+        s, d, n = a["scenario"], a["density"], a["budget"]
+        wins = [w for w in ABLATION_WINDOWS if w[1] <= n] + [(n - 1000, n)]
+        budget = f"{n:,}".replace(",", " ")  # 5 000, as the notes write it
+        lines += [f"### Scenario {s}, {d}: episodes 0-{budget}", "",
+                  "| Method | runs | " + " | ".join(f"reward {lo}-{hi}" for lo, hi in wins)
+                  + f" | success 0-{min(n, 4000)} | seeds |",
+                  "|---|---|" + "---|" * (len(wins) + 2)]
+        for label, group in (("ablation", a["arms"]), ("control", a["controls"])):
+            for m in sorted({r["method"] for r in group}):
+                rs = sorted(_select(group, method=m), key=lambda r: r["seed"])
+                cells = [mean_ci([_window_mean(r["curve"], lo, hi) for r in rs]) for lo, hi in wins]
+                sc = mean_ci([_window_mean(r["curve"], 0, min(n, 4000), "success_rate") for r in rs])
+                seeds = ",".join(str(r["seed"]) for r in rs)
+                lines.append(f"| {m} | {label} | " + " | ".join(_fmt(*c) for c in cells)
+                             + f" | {_fmt(*sc, pct=True)} | {seeds} |")
+                rows.append({"scenario": s, "density": d, "budget": n, "method": m,
+                             "group": label, "seeds": seeds, "success_mean": sc[0],
+                             **{f"reward_{lo}_{hi}_mean": c[0] for (lo, hi), c in zip(wins, cells)},
+                             **{f"reward_{lo}_{hi}_ci95": c[1] for (lo, hi), c in zip(wins, cells)}})
+        lines.append("")
+        for key in ("eval_reward", "success_rate"):
+            p = _ablation_figure(a, out, key, window)
+            if p is not None:
+                lines += [f"![{p.stem}]({p.name})", ""]
+    return lines, rows
+
+
+def _ablation_figure(a: dict, out: Path, key: str, window: int) -> Path | None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    runs = [r for r in a["arms"] + a["controls"] if key in r["curve"][0]]
+    if not runs:
+        return None
+    fig, ax = plt.subplots(figsize=(10, 6))
+    handles: dict = {}
+    _panel(ax, runs, key, window, _colours({r["method"] for r in runs}), handles)
+    ax.legend([h for h, _ in handles.values()],
+              [f"{m} (n={ns[0]})" for m, (_, ns) in handles.items()], fontsize=6, loc="best",
+              framealpha=0.6)
+    ax.set_title(f"scenario {a['scenario']}, {a['density']}: ablations over "
+                 f"{a['budget']} episodes, next to the first {a['budget']} of today's runs",
+                 fontsize=9)
+    fig.tight_layout()
+    path = out / f"ablation_s{a['scenario']}_{a['density']}_{a['budget']}_{_key_name(key)}.png"
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
 def write_csv(path: Path, rows: list[dict]) -> None:
     if not rows:
         path.write_text("")
@@ -717,6 +813,16 @@ def report(paths, out: Path) -> Path:
                   "protocol (the env, evaluation, schedule and budget its runs shared, as Table II "
                   "names them), its methods and their variants inside.", ""]
         parts += [f"![{p.stem}]({p.name})\n" for p in sorted(variants)]
+    abl_lines, abl_rows = ablations(runs, out)
+    write_csv(out / "ablations.csv", abl_rows)
+    if abl_lines:
+        parts += ["## Ablations: runs of a shorter budget next to today's", "",
+                  "Runs whose protocol is today's but for a shorter budget (`train.episodes`), "
+                  "next to the same cell's runs in today's protocol over the same episodes "
+                  "(nothing in training reads the budget, so a paper-budget run's first "
+                  "episodes are what the shorter run trains). Each cell: the mean evaluation "
+                  "reward over the window's evaluation points (3 episodes each), mean ± 95% "
+                  "interval over seeds.", "", *abl_lines]
     parts += ["## Every run: all protocols and variants", ""]
     for name, title, _ in tables:
         parts += [f"### {title.split(':')[0]}: every run", "", *every[name][0], ""]

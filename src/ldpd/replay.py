@@ -5,6 +5,7 @@
     python -m ldpd.replay PATH --episode K --out ep.mp4          # video (.mp4 or .gif)
     python -m ldpd.replay PATH --episode K --frame 12 --out f.png  # one frame (index, or 2.4s)
     python -m ldpd.replay FILE.mcap.part --recover [--out X.mcap]
+    python -m ldpd.replay RUN_DIR... --crashes [--phase final]   # where and how episodes crashed
 
 Errors print one line (``ldpd.replay: error: ...``) and exit with status 2.
 Set LDPD_DEBUG=1 to get the traceback instead.
@@ -40,7 +41,8 @@ def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m ldpd.replay", description=__doc__.split("\n\n")[0],
                 formatter_class=argparse.RawDescriptionHelpFormatter,
                 epilog="\n".join(__doc__.split("\n")[2:8]))
-    p.add_argument("path", help="run dir (with mcap/), an mcap dir, or one .mcap/.mcap.part file")
+    p.add_argument("path", nargs="+", help="run dir (with mcap/), an mcap dir, or one "
+                                           ".mcap/.mcap.part file (several only with --crashes)")
     p.add_argument("--episode", "-e", type=int, help="episode index")
     p.add_argument("--out", "-o", help="output: .mp4/.gif (video), .png (frame), "
                                        "or the recovered .mcap with --recover")
@@ -54,6 +56,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--recover", action="store_true",
                    help="rewrite a cut file as a finished, indexed .mcap (default output: "
                         "<stem>.recovered.mcap next to it; a dir: every .mcap.part in it)")
+    p.add_argument("--crashes", action="store_true",
+                   help="classify every recorded collision (merge, lane change, rear-end, "
+                        "obstacle; who; where): see ldpd.crashes")
+    p.add_argument("--phase", help="with --crashes: only episodes of this phase (train, eval, "
+                                   "final)")
     p.add_argument("--json", action="store_true", help="print the listing/summary as JSON")
     return p
 
@@ -116,7 +123,9 @@ def _pick_episode(path, episode):
 
 
 def _run(a) -> int:
-    path = a.path
+    if len(a.path) > 1 and not a.crashes:
+        raise _Error(f"{len(a.path)} paths: only --crashes reads several (one run per seed)")
+    path = a.path[0]
     if a.recover:
         if a.episode is not None or a.frame is not None:
             raise _Error("--recover takes no --episode/--frame")
@@ -141,6 +150,10 @@ def _run(a) -> int:
                       + (" (input was cut)" if r["truncated"] else ""))
         return 0
 
+    if a.phase is not None and not a.crashes:
+        raise _Error("--phase goes with --crashes")
+    if a.crashes:
+        return _crashes(a)
     if a.out is None:
         if a.frame is not None:
             raise _Error("--frame needs --out FILE.png")
@@ -180,6 +193,35 @@ def _run(a) -> int:
     else:
         write_video(ep, out, fps=a.fps, **kw)
         print(f"wrote {out}: episode {episode}, {len(ep['frames'])} frames at {a.fps:g} fps")
+    return 0
+
+
+def _crashes(a) -> int:
+    from ldpd.crashes import crash_table, episode_crashes
+
+    if a.out is not None or a.frame is not None:
+        raise _Error("--crashes prints a table: it takes no --out/--frame")
+    done = []
+    for k, path in enumerate(a.path):  # several runs (seeds) pooled: episode k:e of the k-th
+        infos = list_episodes(path)
+        phases = sorted({str(i.meta.get("phase")) for i in infos})
+        if a.phase is not None and a.phase not in phases:
+            raise _Error(f"--phase {a.phase}: {path} has phases {', '.join(phases) or 'none'}")
+        infos = [i for i in infos if a.episode is None or i.episode == a.episode]
+        if a.episode is not None and not infos:
+            raise _Error(f"--episode {a.episode}: not in {path}")
+        for info in infos:
+            if a.phase is not None and info.meta.get("phase") != a.phase:
+                continue
+            if info.outcome == "incomplete":
+                continue  # a cut episode's last frame is not its end
+            ep = load_episode(info.file, info.episode)
+            done.append((info.episode if len(a.path) == 1 else f"{k}:{info.episode}",
+                         episode_crashes(ep) if info.outcome == "collision" else []))
+    if a.json:
+        print(json.dumps([{"episode": e, "crashes": cs} for e, cs in done]))
+    else:
+        print(crash_table(done))
     return 0
 
 

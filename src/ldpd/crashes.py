@@ -1,0 +1,139 @@
+"""Where and how recorded episodes crashed (``python -m ldpd.replay RUN --crashes``).
+
+Each collision is read from a recorded episode alone: the vehicles that became crashed in a
+frame are paired by footprint (both vehicles of a collision are marked, the obstacle at the
+merge lane's end is not a vehicle), and each collision is classified by the lanes the two were
+on one decision step before it:
+
+| kind | what |
+|---|---|
+| ``merge`` | one was on the merge lane, the other on the main lane it joins |
+| ``lane_change`` | on two other lanes (scenario 2's main lanes) |
+| ``rear_end`` | on one lane; ``behind`` says which kind was the rear one |
+| ``obstacle`` | one vehicle, on the merge lane, at its end |
+| ``unpaired`` | one vehicle and no obstacle near (its partner crashed earlier) |
+
+Who: ``CAV-HV``, ``CAV-CAV``, ``HV-HV``; where: the lane's role (``merge lane``, ``main lane
+at the merge``, ``ramp``, ``main road``) and x. This is what issue 13 needs to say why the
+students crash: rear-ending a slower HV, being rear-ended while braking, or a merge into a gap
+that was not there.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ldpd.envs.scene import CAV
+
+KINDS = ("merge", "lane_change", "rear_end", "obstacle", "unpaired")
+#: slack beyond touching footprints for pairing two vehicles crashed in the same frame (m): a
+#: frame is 1/5 s after the contact, and both may have moved apart by the impact
+PAIR_SLACK = (3.0, 2.0)
+
+
+def _role(lane: str, x: float, road: dict) -> str:
+    if lane == road.get("merge_lane"):
+        return "merge lane"
+    if lane == road.get("conflict_lane"):
+        return "main lane at the merge"
+    spec = {ln["id"]: ln for ln in road.get("lanes", [])}
+    if spec.get(lane, {}).get("forbidden"):
+        return "ramp"
+    if x > float(road.get("length", np.inf)):
+        return "past the road's end"
+    return "main road"
+
+
+def _who(kind, i, j=None) -> str:
+    names = sorted("CAV" if kind[k] == CAV else "HV" for k in ([i] if j is None else [i, j]))
+    return "-".join(names)
+
+
+def episode_crashes(ep: dict) -> list[dict]:
+    """The collisions of one loaded episode (``ldpd.record.load_episode``), in frame order:
+    ``{"step", "kind", "who", "behind", "where", "x", "speed", "ids"}`` (``behind``: the kind
+    of the rear vehicle of a rear-end, else None; ``speed``: the two speeds a frame before)."""
+    road = ep.get("road") or {}
+    zone_end = float((road.get("merge_zone") or [0.0, np.inf])[1])
+    out = []
+    frames = ep["frames"]
+    for k in range(1, len(frames)):
+        prev, v = frames[k - 1]["vehicles"], frames[k]["vehicles"]
+        ids_prev = {int(i): n for n, i in enumerate(prev["id"])}
+        crashed = np.asarray(v["crashed"], dtype=bool)
+        new = [n for n in np.flatnonzero(crashed)
+               if not (int(v["id"][n]) in ids_prev and bool(prev["crashed"][ids_prev[int(v["id"][n])]]))]
+        x, y = np.asarray(v["x"], float), np.asarray(v["y"], float)
+        length, width = np.asarray(v["length"], float), np.asarray(v["width"], float)
+        kind = np.asarray(v["kind"])
+        # pair the newly crashed vehicles, nearest first
+        cand = []
+        for a in range(len(new)):
+            for b in range(a + 1, len(new)):
+                i, j = new[a], new[b]
+                dx, dy = abs(x[i] - x[j]), abs(y[i] - y[j])
+                if (dx <= (length[i] + length[j]) / 2 + PAIR_SLACK[0]
+                        and dy <= (width[i] + width[j]) / 2 + PAIR_SLACK[1]):
+                    cand.append((float(np.hypot(dx, dy)), i, j))
+        used: set = set()
+        events = []
+        for _, i, j in sorted(cand):
+            if i in used or j in used:
+                continue
+            used |= {i, j}
+            events.append((i, j))
+        events += [(i, None) for i in new if i not in used]
+        for i, j in sorted(events, key=lambda e: x[e[0]]):
+            before = [ids_prev.get(int(v["id"][n])) for n in (i, j) if n is not None]
+            lanes = [prev["lane"][p] if p is not None else v["lane"][n]
+                     for p, n in zip(before, (i, j))]
+            speeds = [float(prev["speed"][p]) if p is not None else float(v["speed"][n])
+                      for p, n in zip(before, (i, j))]
+            behind = None
+            if j is None:
+                on_merge = road.get("merge_lane") in (lanes[0], v["lane"][i])
+                kind_ = "obstacle" if on_merge and x[i] >= zone_end - length[i] else "unpaired"
+                where = _role(lanes[0], float(x[i]), road)
+            else:
+                if lanes[0] == lanes[1]:
+                    kind_ = "rear_end"
+                    rear = i if x[i] < x[j] else j
+                    behind = "CAV" if kind[rear] == CAV else "HV"
+                elif road.get("merge_lane") in lanes:
+                    kind_ = "merge"
+                else:
+                    kind_ = "lane_change"
+                roles = [_role(ln, float(x[n]), road) for ln, n in zip(lanes, (i, j))]
+                where = " / ".join(sorted(set(roles)))
+            out.append({"step": int(frames[k]["step"]), "kind": kind_, "who": _who(kind, i, j),
+                        "behind": behind, "where": where,
+                        "x": round(float(np.mean([x[n] for n in (i, j) if n is not None])), 1),
+                        "speed": [round(s, 1) for s in speeds],
+                        "ids": [int(v["id"][n]) for n in (i, j) if n is not None]})
+    return out
+
+
+def crash_table(episodes: list[tuple[int, list[dict]]]) -> str:
+    """Counts of the collisions of ``(episode, crashes)`` pairs by kind, who and where, then
+    one line per collision; every share is of the collisions listed."""
+    rows = [(e, c) for e, cs in episodes for c in cs]
+    n_ep = len(episodes)
+    n_crash_ep = sum(1 for _, cs in episodes if cs)
+    lines = [f"{n_ep} episode(s), {n_crash_ep} with a collision, {len(rows)} collision(s)"]
+    if not rows:
+        return lines[0]
+    groups: dict[tuple, list] = {}
+    for _, c in rows:
+        key = (c["kind"] + (f" ({c['behind']} behind)" if c["behind"] else ""), c["who"], c["where"])
+        groups.setdefault(key, []).append(c)
+    lines += ["", f"{'kind':<22} {'who':<8} {'where':<34} {'n':>3} {'share':>6} {'mean x':>7} "
+                  f"{'mean step':>9}"]
+    for key, cs in sorted(groups.items(), key=lambda kv: (-len(kv[1]), kv[0])):
+        lines.append(f"{key[0]:<22} {key[1]:<8} {key[2]:<34} {len(cs):>3} "
+                     f"{len(cs) / len(rows):>6.0%} {np.mean([c['x'] for c in cs]):>7.1f} "
+                     f"{np.mean([c['step'] for c in cs]):>9.1f}")
+    lines += ["", f"{'ep':>6} {'step':>4}  {'kind':<10} {'who':<8} {'behind':<6} {'x':>6}  speeds  where"]
+    for e, c in rows:
+        lines.append(f"{e:>6} {c['step']:>4}  {c['kind']:<10} {c['who']:<8} {c['behind'] or '-':<6} "
+                     f"{c['x']:>6.1f}  {'/'.join(f'{s:.1f}' for s in c['speed'])}  {c['where']}")
+    return "\n".join(lines)

@@ -90,3 +90,17 @@ def test_replay_crashes_table_and_errors(tmp_path, capsys):
                        (["--crashes", "--out", "x.png"], "takes no --out")):
         code, out, err = _cli([str(tmp_path / "run"), *argv], capsys)
         assert code == 2 and what in err and err.count("\n") == 1, err
+
+
+def test_a_vehicle_into_a_wreck_of_an_earlier_frame(tmp_path):
+    """Two HVs collide at x 200 (step 1); at step 2 a CAV runs into them: a wreck, not a
+    collision of its own kind, and not unpaired."""
+    lanes = ["a-b-0"] * 3
+    frames = [_frame(0, [200.0, 204.0, 150.0], [0.0] * 3, lanes, [1, 1, 0], [False] * 3),
+              _frame(1, [201.0, 204.5, 170.0], [0.0] * 3, lanes, [1, 1, 0], [True, True, False]),
+              _frame(2, [201.0, 204.5, 196.5], [0.0] * 3, lanes, [1, 1, 0], [True, True, True],
+                     [0.0, 0.0, 25.0])]
+    got = episode_crashes({"road": MERGE_ROAD, "frames": frames})
+    assert [(c["step"], c["kind"], c["who"]) for c in got] == [(1, "rear_end", "HV-HV"),
+                                                              (2, "wreck", "CAV-HV")]
+    assert got[1]["ids"] == [2, 0] and got[1]["where"] == "main road"

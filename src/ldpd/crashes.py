@@ -11,7 +11,8 @@ on one decision step before it:
 | ``lane_change`` | on two other lanes (scenario 2's main lanes) |
 | ``rear_end`` | on one lane; ``behind`` says which kind was the rear one |
 | ``obstacle`` | one vehicle, on the merge lane, at its end |
-| ``unpaired`` | one vehicle and no obstacle near (its partner crashed earlier) |
+| ``wreck`` | one vehicle, into a vehicle that crashed in an earlier frame |
+| ``unpaired`` | one vehicle, and neither near |
 
 Who: ``CAV-HV``, ``CAV-CAV``, ``HV-HV``; where: the lane's role (``merge lane``, ``main lane
 at the merge``, ``ramp``, ``main road``) and x. This is what issue 13 needs to say why the
@@ -25,7 +26,7 @@ import numpy as np
 
 from ldpd.envs.scene import CAV
 
-KINDS = ("merge", "lane_change", "rear_end", "obstacle", "unpaired")
+KINDS = ("merge", "lane_change", "rear_end", "obstacle", "wreck", "unpaired")
 #: slack beyond touching footprints for pairing two vehicles crashed in the same frame (m): a
 #: frame is 1/5 s after the contact, and both may have moved apart by the impact
 PAIR_SLACK = (3.0, 2.0)
@@ -66,15 +67,18 @@ def episode_crashes(ep: dict) -> list[dict]:
         x, y = np.asarray(v["x"], float), np.asarray(v["y"], float)
         length, width = np.asarray(v["length"], float), np.asarray(v["width"], float)
         kind = np.asarray(v["kind"])
+
+        def at_obstacle(i) -> bool:  # on the merge lane (now or a frame before), at its end
+            was = prev["lane"][ids_prev[int(v["id"][i])]] if int(v["id"][i]) in ids_prev else None
+            return road.get("merge_lane") in (was, v["lane"][i]) and x[i] >= zone_end - length[i]
+
+        def touch(i, j) -> bool:  # footprints within the slack of each other
+            return (abs(x[i] - x[j]) <= (length[i] + length[j]) / 2 + PAIR_SLACK[0]
+                    and abs(y[i] - y[j]) <= (width[i] + width[j]) / 2 + PAIR_SLACK[1])
+
         # pair the newly crashed vehicles, nearest first
-        cand = []
-        for a in range(len(new)):
-            for b in range(a + 1, len(new)):
-                i, j = new[a], new[b]
-                dx, dy = abs(x[i] - x[j]), abs(y[i] - y[j])
-                if (dx <= (length[i] + length[j]) / 2 + PAIR_SLACK[0]
-                        and dy <= (width[i] + width[j]) / 2 + PAIR_SLACK[1]):
-                    cand.append((float(np.hypot(dx, dy)), i, j))
+        cand = [(float(np.hypot(x[i] - x[j], y[i] - y[j])), i, j)
+                for a, i in enumerate(new) for j in new[a + 1:] if touch(i, j)]
         used: set = set()
         events = []
         for _, i, j in sorted(cand):
@@ -82,7 +86,11 @@ def episode_crashes(ep: dict) -> list[dict]:
                 continue
             used |= {i, j}
             events.append((i, j))
-        events += [(i, None) for i in new if i not in used]
+        # a vehicle crashed alone: into the obstacle, else into a wreck of an earlier frame
+        old = [n for n in np.flatnonzero(crashed) if n not in new]
+        for i in (n for n in new if n not in used):
+            near = [] if at_obstacle(i) else [n for n in old if touch(i, n)]
+            events.append((i, min(near, key=lambda n: abs(x[i] - x[n])) if near else None))
         for i, j in sorted(events, key=lambda e: x[e[0]]):
             before = [ids_prev.get(int(v["id"][n])) for n in (i, j) if n is not None]
             lanes = [prev["lane"][p] if p is not None else v["lane"][n]
@@ -90,9 +98,11 @@ def episode_crashes(ep: dict) -> list[dict]:
             speeds = [float(prev["speed"][p]) if p is not None else float(v["speed"][n])
                       for p, n in zip(before, (i, j))]
             behind = None
-            if j is None:
-                on_merge = road.get("merge_lane") in (lanes[0], v["lane"][i])
-                kind_ = "obstacle" if on_merge and x[i] >= zone_end - length[i] else "unpaired"
+            if j is not None and j in old:  # the other crashed earlier, and stands there
+                kind_ = "wreck"
+                where = _role(lanes[0], float(x[i]), road)
+            elif j is None:
+                kind_ = "obstacle" if at_obstacle(i) else "unpaired"
                 where = _role(lanes[0], float(x[i]), road)
             else:
                 if lanes[0] == lanes[1]:

@@ -160,19 +160,22 @@ def test_ablations_at_a_shorter_budget_sit_next_to_todays_first_episodes(tmp_pat
     for k, s in enumerate((0, 2000, 2021)):
         # control: points at 0, 2 000, 4 000, 5 000 (in the window) and 6 000, 20 000 (not)
         _run(tmp_path / "runs", f"ldpd_{s}", "ldpd", s, 30.0, 0.9, **hard,
-             curve=[(0, -50.0), (2000, -20.0 + k), (4000, 0.0), (5000, 10.0), (6000, 99.0),
+             teaching={"execute": "student"}, curve=[(0, -50.0), (2000, -20.0 + k), (4000, 0.0), (5000, 10.0), (6000, 99.0),
                     (20000, 30.0)])
         _run(tmp_path / "runs", f"maa2c_{s}", "maa2c", s, 5.0, 0.5, **hard,
              curve=[(0, -50.0), (2000, -40.0), (4000, -30.0), (5000, -10.0), (20000, 5.0)])
         _run(tmp_path / "runs", f"lambda1_{s}", "ldpd", s, 12.0, 0.7, density="hard",
              train={"update_schedule": "batch", "episodes": 5000},
-             teaching={"execute": "teacher", "lambda0": 1.0},
+             teaching={"execute": "student", "lambda0": 1.0},
              curve=[(0, -50.0), (2000, -30.0), (4000, -10.0), (5000, 12.0)])
     lines, rows = ablations(load_runs([tmp_path / "runs"]), tmp_path)
     by = {(r["method"], r["group"]): r for r in rows}
-    assert set(by) == {("ldpd[teaching.lambda0=1.0]", "ablation"), ("ldpd", "control"),
-                       ("maa2c", "control")}
-    ctrl = by[("ldpd", "control")]
+    # the settings every LDPD run shares are named once, each label says what its arm changed
+    assert set(by) == {("ldpd[teaching.lambda0=1.0]", "ablation"),
+                       ("ldpd (shared settings)", "control"), ("maa2c", "control")}
+    assert "Every `ldpd` row also has `teaching.execute=student`." in lines
+    ctrl = by[("ldpd (shared settings)", "control")]
+    assert ctrl["full_method"] == "ldpd[teaching.execute=student]"
     # 0-2 000: points 0 and 2 000 -> seeds -35, -34.5, -34; 2 000-4 000: the 4 000 point only
     assert ctrl["reward_0_2000_mean"] == pytest.approx(-34.5)
     assert ctrl["reward_0_2000_ci95"] == pytest.approx(4.303 * 0.5 / 3 ** 0.5)

@@ -689,9 +689,35 @@ def ablation_sets(runs) -> list[dict]:
                                                        if float(row["episode"]) <= n]}
                         for r, own, p in split if p == ""]
                 if arms and ctrl:
-                    out.append({"scenario": s, "density": d, "budget": n, "arms": arms,
-                                "controls": ctrl})
+                    out.append({"scenario": s, "density": d, "budget": n,
+                                **_factor_shared(arms, ctrl)})
     return out
+
+
+def _factor_shared(arms: list[dict], ctrl: list[dict]) -> dict:
+    """The arms and controls relabelled without the settings every variant of their method
+    shares (``shared``: method -> those items), so that a label says what the arm changed:
+    ``ldpd[teaching.lambda0=1.0]``, and ``ldpd (shared settings)`` for the control. Each run
+    keeps its full name in ``full``."""
+    names = {r["method"] for r in arms + ctrl}
+    shared: dict[str, list[str]] = {}
+    for base in {m.split("[")[0] for m in names}:
+        variants = [set(_items(m)) for m in names if m.split("[")[0] == base]
+        common = set.intersection(*variants) if len(variants) > 1 else set()
+        if common:  # in the order the first variant names them
+            first = next(m for m in sorted(names) if m.split("[")[0] == base)
+            shared[base] = [i for i in _items(first) if i in common]
+
+    def relabel(r):
+        base = r["method"].split("[")[0]
+        if base not in shared:
+            return {**r, "full": r["method"]}
+        rest = [i for i in _items(r["method"]) if i not in shared[base]]
+        label = f"{base}[{','.join(rest)}]" if rest else f"{base} (shared settings)"
+        return {**r, "method": label, "full": r["method"]}
+
+    return {"arms": [relabel(r) for r in arms], "controls": [relabel(r) for r in ctrl],
+            "shared": shared}
 
 
 def ablations(runs, out: Path, window: int = 10) -> tuple[list[str], list[dict]]:
@@ -708,6 +734,8 @@ def ablations(runs, out: Path, window: int = 10) -> tuple[list[str], list[dict]]
                   "| Method | runs | " + " | ".join(f"reward {lo}-{hi}" for lo, hi in wins)
                   + f" | success 0-{min(n, 4000)} | seeds |",
                   "|---|---|" + "---|" * (len(wins) + 2)]
+        lines[-2:-2] = [f"Every `{base}` row also has `{','.join(items)}`." for base, items
+                        in sorted(a["shared"].items())] + [""] * bool(a["shared"])
         for label, group in (("ablation", a["arms"]), ("control", a["controls"])):
             for m in sorted({r["method"] for r in group}):
                 rs = sorted(_select(group, method=m), key=lambda r: r["seed"])
@@ -717,7 +745,7 @@ def ablations(runs, out: Path, window: int = 10) -> tuple[list[str], list[dict]]
                 lines.append(f"| {m} | {label} | " + " | ".join(_fmt(*c) for c in cells)
                              + f" | {_fmt(*sc, pct=True)} | {seeds} |")
                 rows.append({"scenario": s, "density": d, "budget": n, "method": m,
-                             "group": label, "seeds": seeds, "success_mean": sc[0],
+                             "full_method": rs[0]["full"], "group": label, "seeds": seeds, "success_mean": sc[0],
                              **{f"reward_{lo}_{hi}_mean": c[0] for (lo, hi), c in zip(wins, cells)},
                              **{f"reward_{lo}_{hi}_ci95": c[1] for (lo, hi), c in zip(wins, cells)}})
         lines.append("")

@@ -15,7 +15,10 @@ named by its ``eval.deterministic``, without a curve. Writes to ``--out``:
 * ``fig4_reward.png`` / ``fig4_success.png``: Fig. 4's six panels, the evaluation reward (and
   success rate) against the training episode, per method: mean and 95% band over seeds;
   ``fig4_avg_speed.png`` / ``fig4_entropy.png``: the same for the evaluation speed and the
-  students' policy entropy (where metrics.csv has them).
+  students' policy entropy (where metrics.csv has them);
+* ``ablations.csv`` and ``ablation_s{s}_{d}_{budget}_{reward,success}.png``: runs of a shorter
+  budget (``train.episodes``, e.g. ``experiments/ablation_s1_hard.sh``) next to the first
+  episodes of the same cell's runs in today's protocol, window by window (``ablations``).
 
 A method is the algorithm's name (``ldpd`` is the paper's "Ours") plus the settings that make it
 a variant (``VARIANT_KEYS``, e.g. ``ldpd[teaching.execute=student]``). A cell without runs says

@@ -87,7 +87,8 @@ def test_replay_crashes_table_and_errors(tmp_path, capsys):
     assert code == 2 and "only --crashes reads several" in err
     for argv, what in ((["--crashes", "--phase", "bogus"], "has phases eval, final"),
                        (["--phase", "final"], "--phase goes with --crashes"),
-                       (["--crashes", "--out", "x.png"], "takes no --out")):
+                       (["--crashes", "--out", "x.png"], "takes no --out"),
+                       (["--crashes", "--recover"], "one at a time")):
         code, out, err = _cli([str(tmp_path / "run"), *argv], capsys)
         assert code == 2 and what in err and err.count("\n") == 1, err
 

@@ -125,6 +125,8 @@ def _pick_episode(path, episode):
 def _run(a) -> int:
     if len(a.path) > 1 and not a.crashes:
         raise _Error(f"{len(a.path)} paths: only --crashes reads several (one run per seed)")
+    if a.recover and a.crashes:
+        raise _Error("--recover and --crashes: one at a time")
     path = a.path[0]
     if a.recover:
         if a.episode is not None or a.frame is not None:

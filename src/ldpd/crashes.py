@@ -62,15 +62,16 @@ def episode_crashes(ep: dict) -> list[dict]:
         prev, v = frames[k - 1]["vehicles"], frames[k]["vehicles"]
         ids_prev = {int(i): n for n, i in enumerate(prev["id"])}
         crashed = np.asarray(v["crashed"], dtype=bool)
+        was = [ids_prev.get(int(i)) for i in v["id"]]  # each row's row a frame before
         new = [n for n in np.flatnonzero(crashed)
-               if not (int(v["id"][n]) in ids_prev and bool(prev["crashed"][ids_prev[int(v["id"][n])]]))]
+               if not (was[n] is not None and bool(prev["crashed"][was[n]]))]
         x, y = np.asarray(v["x"], float), np.asarray(v["y"], float)
         length, width = np.asarray(v["length"], float), np.asarray(v["width"], float)
         kind = np.asarray(v["kind"])
 
         def at_obstacle(i) -> bool:  # on the merge lane (now or a frame before), at its end
-            was = prev["lane"][ids_prev[int(v["id"][i])]] if int(v["id"][i]) in ids_prev else None
-            return road.get("merge_lane") in (was, v["lane"][i]) and x[i] >= zone_end - length[i]
+            before = prev["lane"][was[i]] if was[i] is not None else None
+            return road.get("merge_lane") in (before, v["lane"][i]) and x[i] >= zone_end - length[i]
 
         def touch(i, j) -> bool:  # footprints within the slack of each other
             return (abs(x[i] - x[j]) <= (length[i] + length[j]) / 2 + PAIR_SLACK[0]
@@ -92,7 +93,7 @@ def episode_crashes(ep: dict) -> list[dict]:
             near = [] if at_obstacle(i) else [n for n in old if touch(i, n)]
             events.append((i, min(near, key=lambda n: abs(x[i] - x[n])) if near else None))
         for i, j in sorted(events, key=lambda e: x[e[0]]):
-            before = [ids_prev.get(int(v["id"][n])) for n in (i, j) if n is not None]
+            before = [was[n] for n in (i, j) if n is not None]
             lanes = [prev["lane"][p] if p is not None else v["lane"][n]
                      for p, n in zip(before, (i, j))]
             speeds = [float(prev["speed"][p]) if p is not None else float(v["speed"][n])
@@ -134,7 +135,8 @@ def crash_table(episodes: list[tuple[int, list[dict]]]) -> str:
         return lines[0]
     groups: dict[tuple, list] = {}
     for _, c in rows:
-        key = (c["kind"] + (f" ({c['behind']} behind)" if c["behind"] else ""), c["who"], c["where"])
+        kind = c["kind"] + (f" ({c['behind']} behind)" if c["behind"] else "")
+        key = (kind, c["who"], c["where"])
         groups.setdefault(key, []).append(c)
     lines += ["", f"{'kind':<22} {'who':<8} {'where':<34} {'n':>3} {'share':>6} {'mean x':>7} "
                   f"{'mean step':>9}"]
@@ -142,8 +144,10 @@ def crash_table(episodes: list[tuple[int, list[dict]]]) -> str:
         lines.append(f"{key[0]:<22} {key[1]:<8} {key[2]:<34} {len(cs):>3} "
                      f"{len(cs) / len(rows):>6.0%} {np.mean([c['x'] for c in cs]):>7.1f} "
                      f"{np.mean([c['step'] for c in cs]):>9.1f}")
-    lines += ["", f"{'ep':>6} {'step':>4}  {'kind':<10} {'who':<8} {'behind':<6} {'x':>6}  speeds  where"]
+    lines += ["", f"{'ep':>6} {'step':>4}  {'kind':<10} {'who':<8} {'behind':<6} {'x':>6}  "
+                  "speeds  where"]
     for e, c in rows:
-        lines.append(f"{e:>6} {c['step']:>4}  {c['kind']:<10} {c['who']:<8} {c['behind'] or '-':<6} "
-                     f"{c['x']:>6.1f}  {'/'.join(f'{s:.1f}' for s in c['speed'])}  {c['where']}")
+        speeds = "/".join(f"{s:.1f}" for s in c["speed"])
+        lines.append(f"{e:>6} {c['step']:>4}  {c['kind']:<10} {c['who']:<8} "
+                     f"{c['behind'] or '-':<6} {c['x']:>6.1f}  {speeds}  {c['where']}")
     return "\n".join(lines)

@@ -172,9 +172,9 @@ def test_ablations_at_a_shorter_budget_sit_next_to_todays_first_episodes(tmp_pat
     by = {(r["method"], r["group"]): r for r in rows}
     # the settings every LDPD run shares are named once, each label says what its arm changed
     assert set(by) == {("ldpd[teaching.lambda0=1.0]", "ablation"),
-                       ("ldpd (shared settings)", "control"), ("maa2c", "control")}
+                       ("ldpd (shared settings, defaults otherwise)", "control"), ("maa2c", "control")}
     assert "Every `ldpd` row also has `teaching.execute=student`." in lines
-    ctrl = by[("ldpd (shared settings)", "control")]
+    ctrl = by[("ldpd (shared settings, defaults otherwise)", "control")]
     assert ctrl["full_method"] == "ldpd[teaching.execute=student]"
     # 0-2 000: points 0 and 2 000 -> seeds -35, -34.5, -34; 2 000-4 000: the 4 000 point only
     assert ctrl["reward_0_2000_mean"] == pytest.approx(-34.5)

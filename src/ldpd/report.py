@@ -700,7 +700,8 @@ def ablation_sets(runs) -> list[dict]:
 def _factor_shared(arms: list[dict], ctrl: list[dict]) -> dict:
     """The arms and controls relabelled without the settings every variant of their method
     shares (``shared``: method -> those items), so that a label says what the arm changed:
-    ``ldpd[teaching.lambda0=1.0]``, and ``ldpd (shared settings)`` for the control. Each run
+    ``ldpd[teaching.lambda0=1.0]``, and ``ldpd (shared settings, defaults otherwise)`` for a
+    run that sets nothing else. Each run
     keeps its full name in ``full``."""
     names = {r["method"] for r in arms + ctrl}
     shared: dict[str, list[str]] = {}
@@ -716,7 +717,8 @@ def _factor_shared(arms: list[dict], ctrl: list[dict]) -> dict:
         if base not in shared:
             return {**r, "full": r["method"]}
         rest = [i for i in _items(r["method"]) if i not in shared[base]]
-        label = f"{base}[{','.join(rest)}]" if rest else f"{base} (shared settings)"
+        label = (f"{base}[{','.join(rest)}]" if rest
+                 else f"{base} (shared settings, defaults otherwise)")
         return {**r, "method": label, "full": r["method"]}
 
     return {"arms": [relabel(r) for r in arms], "controls": [relabel(r) for r in ctrl],

@@ -6,9 +6,11 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 
 from ldpd.crashes import episode_crashes
 from ldpd.record import RunRecorder, load_episode
+from ldpd.record.errors import RecordError
 from test_record import CONFIG, ROAD, _cli
 
 MERGE_ROAD = {**ROAD, "merge_lane": "b-c-1", "conflict_lane": "b-c-0", "merge_zone": [320.0, 420.0]}
@@ -25,7 +27,7 @@ def _frame(step, x, y, lane, kind, crashed, speed=None):
 
 
 def _episodes():
-    """0: a CAV on the merge lane (y 4) cuts into an HV on the main lane at x 340; 1: a CAV
+    """0: a CAV on the merge lane (y 4) cuts into an HV on the main lane at x 340; 1: an HV
     at 22 m/s runs into a CAV braking ahead of it on the main road (x 200), while an HV crashes
     into the obstacle at the merge lane's end (x 418); 2: no collision."""
     ok = [False] * 3
@@ -34,9 +36,9 @@ def _episodes():
              _frame(1, [338.0, 340.5, 105.0], [1.5, 0.0, 0.0], ["b-c-0", "b-c-0", "a-b-0"],
                     [0, 1, 0], [True, True, False])]
     rear = [_frame(0, [190.0, 196.0, 410.0], [0.0, 0.0, 4.0], ["a-b-0", "a-b-0", "b-c-1"],
-                   [0, 0, 1], ok, [22.0, 12.0, 20.0]),
+                   [1, 0, 1], ok, [22.0, 12.0, 20.0]),
             _frame(1, [194.5, 198.0, 418.0], [0.0, 0.0, 4.0], ["a-b-0", "a-b-0", "b-c-1"],
-                   [0, 0, 1], [True, True, True])]
+                   [1, 0, 1], [True, True, True])]
     clean = [_frame(k, [100.0 + 5 * k], [0.0], ["a-b-0"], [0], [False]) for k in range(3)]
     return {0: merge, 1: rear, 2: clean}
 
@@ -63,7 +65,7 @@ def test_each_collision_kind_from_the_recording(tmp_path):
                       "speed": [24.0, 26.0], "ids": [0, 1]}]
     rear, obstacle = episode_crashes(load_episode(tmp_path / "run", 1))
     assert (rear["kind"], rear["who"], rear["behind"], rear["where"], rear["x"]) == \
-        ("rear_end", "CAV-CAV", "CAV", "main road", 196.2)
+        ("rear_end", "CAV-HV", "HV", "main road", 196.2)
     assert rear["speed"] == [22.0, 12.0]  # the step before: the rear one was 10 m/s faster
     assert (obstacle["kind"], obstacle["who"], obstacle["where"], obstacle["ids"]) == \
         ("obstacle", "HV", "merge lane", [2])
@@ -74,7 +76,7 @@ def test_replay_crashes_table_and_errors(tmp_path, capsys):
     code, out, err = _cli([str(tmp_path / "run"), "--crashes"], capsys)
     assert code == 0 and err == ""
     assert out.splitlines()[0] == "3 episode(s), 2 with a collision, 3 collision(s)"
-    assert "rear_end (CAV behind)  CAV-CAV  main road" in out and " 33%" in out
+    assert "rear_end (HV behind)   CAV-HV   main road" in out and " 33%" in out
     code, out, _ = _cli([str(tmp_path / "run"), "--crashes", "--phase", "final", "--json"], capsys)
     got = json.loads(out)
     assert [g["episode"] for g in got] == [1, 2] and [len(g["crashes"]) for g in got] == [2, 0]
@@ -105,3 +107,10 @@ def test_a_vehicle_into_a_wreck_of_an_earlier_frame(tmp_path):
     assert [(c["step"], c["kind"], c["who"]) for c in got] == [(1, "rear_end", "HV-HV"),
                                                               (2, "wreck", "CAV-HV")]
     assert got[1]["ids"] == [2, 0] and got[1]["where"] == "main road"
+
+
+def test_a_recording_without_the_fields_is_one_clear_error():
+    frames = _episodes()[0]
+    del frames[1]["vehicles"]["crashed"]
+    with pytest.raises(RecordError, match="frame 1 has no vehicle field crashed"):
+        episode_crashes({"file": "x.mcap", "episode": 0, "road": MERGE_ROAD, "frames": frames})

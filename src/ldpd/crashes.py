@@ -25,20 +25,21 @@ from __future__ import annotations
 import numpy as np
 
 from ldpd.envs.scene import CAV
+from ldpd.record.errors import RecordError
 
-KINDS = ("merge", "lane_change", "rear_end", "obstacle", "wreck", "unpaired")
+#: the vehicle fields of a frame this reads (``Scene.frame()`` writes them all)
+FIELDS = ("id", "kind", "x", "y", "speed", "length", "width", "lane", "crashed")
 #: slack beyond touching footprints for pairing two vehicles crashed in the same frame (m): a
 #: frame is 1/5 s after the contact, and both may have moved apart by the impact
 PAIR_SLACK = (3.0, 2.0)
 
 
-def _role(lane: str, x: float, road: dict) -> str:
+def _role(lane: str, x: float, road: dict, ramp: set) -> str:
     if lane == road.get("merge_lane"):
         return "merge lane"
     if lane == road.get("conflict_lane"):
         return "main lane at the merge"
-    spec = {ln["id"]: ln for ln in road.get("lanes", [])}
-    if spec.get(lane, {}).get("forbidden"):
+    if lane in ramp:  # the other lanes no vehicle may change out of
         return "ramp"
     if x > float(road.get("length", np.inf)):
         return "past the road's end"
@@ -55,6 +56,13 @@ def episode_crashes(ep: dict) -> list[dict]:
     ``{"step", "kind", "who", "behind", "where", "x", "speed", "ids"}`` (``behind``: the kind
     of the rear vehicle of a rear-end, else None; ``speed``: the two speeds a frame before)."""
     road = ep.get("road") or {}
+    ramp = {ln.get("id") for ln in road.get("lanes", []) if ln.get("forbidden")}
+    for k, f in enumerate(ep["frames"]):
+        missing = [n for n in FIELDS if n not in (f.get("vehicles") or {})]
+        if missing:
+            raise RecordError(f"{ep.get('file', 'recording')}: episode {ep.get('episode')}, "
+                              f"frame {k} has no vehicle field {', '.join(missing)}: "
+                              "ldpd.crashes needs " + ", ".join(FIELDS))
     zone_end = float((road.get("merge_zone") or [0.0, np.inf])[1])
     out = []
     frames = ep["frames"]
@@ -101,10 +109,10 @@ def episode_crashes(ep: dict) -> list[dict]:
             behind = None
             if j is not None and j in old:  # the other crashed earlier, and stands there
                 kind_ = "wreck"
-                where = _role(lanes[0], float(x[i]), road)
+                where = _role(lanes[0], float(x[i]), road, ramp)
             elif j is None:
                 kind_ = "obstacle" if at_obstacle(i) else "unpaired"
-                where = _role(lanes[0], float(x[i]), road)
+                where = _role(lanes[0], float(x[i]), road, ramp)
             else:
                 if lanes[0] == lanes[1]:
                     kind_ = "rear_end"
@@ -114,7 +122,7 @@ def episode_crashes(ep: dict) -> list[dict]:
                     kind_ = "merge"
                 else:
                     kind_ = "lane_change"
-                roles = [_role(ln, float(x[n]), road) for ln, n in zip(lanes, (i, j))]
+                roles = [_role(ln, float(x[n]), road, ramp) for ln, n in zip(lanes, (i, j))]
                 where = " / ".join(sorted(set(roles)))
             out.append({"step": int(frames[k]["step"]), "kind": kind_, "who": _who(kind, i, j),
                         "behind": behind, "where": where,

@@ -434,6 +434,13 @@ def table4(runs) -> tuple[list[str], list[dict]]:
 
 
 # ---------------------------------------------------------------------- curves
+def _window_mean(curve, lo: int, hi: int, key: str = "eval_reward") -> float:
+    """Mean of ``key`` over the evaluation points of episodes lo < e <= hi (0 <= e for lo = 0)."""
+    vals = [float(row[key]) for row in curve if row.get(key) not in (None, "")
+            and (lo < float(row["episode"]) or lo == 0) and float(row["episode"]) <= hi]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
 def _smooth(y: np.ndarray, window: int) -> np.ndarray:
     """Trailing mean over ``window`` evaluation points (3 episodes each: one point is noise)."""
     if window <= 1 or y.size == 0:
@@ -535,6 +542,13 @@ def _panel(ax, train, key: str, window: int, colour, handles) -> None:
         ax.text(0.5, 0.5, "missing", ha="center", va="center", transform=ax.transAxes)
 
 
+def _legend(ax, handles) -> None:
+    """One panel's legend: each method with its number of seeds."""
+    ax.legend([h for h, _ in handles.values()],
+              [f"{m} (n={ns[0]})" for m, (_, ns) in handles.items()], fontsize=6, loc="best",
+              framealpha=0.6)
+
+
 def _colours(methods):
     import matplotlib.pyplot as plt
 
@@ -620,9 +634,7 @@ def variant_curves(runs, out: Path, key: str = "eval_reward", window: int = 10) 
                 _panel(ax, groups[g], key, window, colour, handles)
                 ax.set_title("today's protocol" if not g else g.replace(",", ", "),
                              fontsize=9, wrap=True)
-                ax.legend([h for h, _ in handles.values()],
-                          [f"{m} (n={ns[0]})" for m, (_, ns) in handles.items()],
-                          fontsize=6, loc="best", framealpha=0.6)
+                _legend(ax, handles)
             for k in range(len(order), nrows * cols):
                 axes[k // cols][k % cols].axis("off")
             fig.suptitle(f"scenario {s}, {d}: every training run, one panel per protocol")
@@ -645,8 +657,7 @@ def early_and_final(runs) -> tuple[list[str], list[dict]]:
         for d in DENSITIES:
             for m in sorted({r["method"] for r in _select(train, scenario=s, density=d)}):
                 rs = _select(train, scenario=s, density=d, method=m)
-                early = [float(np.mean([float(row["eval_reward"]) for row in r["curve"]
-                                        if float(row["episode"]) <= 4000]))
+                early = [_window_mean(r["curve"], 0, 4000)
                          for r in rs if r.get("curve")]  # a re-evaluation has no curve
                 e = mean_ci(early)
                 f = mean_ci([r["eval"]["reward"] for r in rs])
@@ -664,13 +675,6 @@ def early_and_final(runs) -> tuple[list[str], list[dict]]:
 #: 2 000 after it, the paper's early exploration (0-4 000); the budget's last 1 000 is added
 ABLATION_WINDOWS = ((0, 2000), (2000, 4000), (0, 4000))
 _BUDGET = re.compile(r"^train\.episodes=(\d+)$")
-
-
-def _window_mean(curve, lo: int, hi: int, key: str = "eval_reward") -> float:
-    """Mean of ``key`` over the evaluation points of episodes lo < e <= hi (0 <= e for lo = 0)."""
-    vals = [float(row[key]) for row in curve if row.get(key) not in (None, "")
-            and (lo < float(row["episode"]) or lo == 0) and float(row["episode"]) <= hi]
-    return float(np.mean(vals)) if vals else float("nan")
 
 
 def ablation_sets(runs) -> list[dict]:
@@ -701,8 +705,7 @@ def _factor_shared(arms: list[dict], ctrl: list[dict]) -> dict:
     """The arms and controls relabelled without the settings every variant of their method
     shares (``shared``: method -> those items), so that a label says what the arm changed:
     ``ldpd[teaching.lambda0=1.0]``, and ``ldpd (shared settings, defaults otherwise)`` for a
-    run that sets nothing else. Each run
-    keeps its full name in ``full``."""
+    run that sets nothing else. Each run keeps its full name in ``full``."""
     names = {r["method"] for r in arms + ctrl}
     shared: dict[str, list[str]] = {}
     for base in {m.split("[")[0] for m in names}:
@@ -744,13 +747,16 @@ def ablations(runs, out: Path, window: int = 10) -> tuple[list[str], list[dict]]
         for label, group in (("ablation", a["arms"]), ("control", a["controls"])):
             for m in sorted({r["method"] for r in group}):
                 rs = sorted(_select(group, method=m), key=lambda r: r["seed"])
-                cells = [mean_ci([_window_mean(r["curve"], lo, hi) for r in rs]) for lo, hi in wins]
-                sc = mean_ci([_window_mean(r["curve"], 0, min(n, 4000), "success_rate") for r in rs])
+                cells = [mean_ci([_window_mean(r["curve"], lo, hi) for r in rs])
+                         for lo, hi in wins]
+                sc = mean_ci([_window_mean(r["curve"], 0, min(n, 4000), "success_rate")
+                              for r in rs])
                 seeds = ",".join(str(r["seed"]) for r in rs)
                 lines.append(f"| {m} | {label} | " + " | ".join(_fmt(*c) for c in cells)
                              + f" | {_fmt(*sc, pct=True)} | {seeds} |")
                 rows.append({"scenario": s, "density": d, "budget": n, "method": m,
-                             "full_method": rs[0]["full"], "group": label, "seeds": seeds, "success_mean": sc[0],
+                             "full_method": rs[0]["full"], "group": label, "seeds": seeds,
+                             "success_mean": sc[0],
                              **{f"reward_{lo}_{hi}_mean": c[0] for (lo, hi), c in zip(wins, cells)},
                              **{f"reward_{lo}_{hi}_ci95": c[1] for (lo, hi), c in zip(wins, cells)}})
         lines.append("")
@@ -773,9 +779,7 @@ def _ablation_figure(a: dict, out: Path, key: str, window: int) -> Path | None:
     fig, ax = plt.subplots(figsize=(10, 6))
     handles: dict = {}
     _panel(ax, runs, key, window, _colours({r["method"] for r in runs}), handles)
-    ax.legend([h for h, _ in handles.values()],
-              [f"{m} (n={ns[0]})" for m, (_, ns) in handles.items()], fontsize=6, loc="best",
-              framealpha=0.6)
+    _legend(ax, handles)
     ax.set_title(f"scenario {a['scenario']}, {a['density']}: ablations over "
                  f"{a['budget']} episodes, next to the first {a['budget']} of today's runs",
                  fontsize=9)

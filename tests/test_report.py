@@ -168,6 +168,10 @@ def test_ablations_at_a_shorter_budget_sit_next_to_todays_first_episodes(tmp_pat
              train={"update_schedule": "batch", "episodes": 5000},
              teaching={"execute": "student", "lambda0": 1.0},
              curve=[(0, -50.0), (2000, -30.0), (4000, -10.0), (5000, 12.0)])
+        # the same arm carried on to 20 000 episodes: its first 5 000 are the arm's, no control
+        _run(tmp_path / "runs", f"lambda1_extended_{s}", "ldpd", s, 20.0, 0.8, **hard,
+             teaching={"execute": "student", "lambda0": 1.0},
+             curve=[(0, -50.0), (2000, -30.0), (4000, -10.0), (5000, 12.0), (20000, 20.0)])
     from ldpd.report import ablation_sets
     (a,) = ablation_sets(load_runs([tmp_path / "runs"]))
     # the controls are drawn only up to the arms' budget: the 6 000 and 20 000 points are cut

@@ -692,9 +692,12 @@ def ablation_sets(runs) -> list[dict]:
                               if _BUDGET.match(p)})
             for n in budgets:
                 arms = [{**r, "method": own} for r, own, p in split if p == f"train.episodes={n}"]
+                # an arm carried on to the paper's budget (experiments/extend_sweep.sh) is the
+                # arm again over these episodes: not a control of itself
                 ctrl = [{**r, "method": own, "curve": [row for row in r["curve"]
                                                        if float(row["episode"]) <= n]}
-                        for r, own, p in split if p == ""]
+                        for r, own, p in split
+                        if p == "" and own not in {a["method"] for a in arms}]
                 if arms and ctrl:
                     out.append({"scenario": s, "density": d, "budget": n,
                                 **_factor_shared(arms, ctrl)})

@@ -1,0 +1,11 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=hard
+- seed=0
+- teaching.extra_steps=kl
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- teaching.execute=teacher
+- train.episodes=20000
+- train.progress=log

@@ -1,26 +1,39 @@
 #!/usr/bin/env bash
 # Continue a finished sweep's runs to a larger budget: copy outputs/study/SRC's run directories
 # (checkpoints, metrics.csv, recordings) to outputs/study/NAME without their eval*.json, whose
-# presence marks a run done, so that population_study.sh resumes each one from its last
-# checkpoint and trains on to train.episodes=EPISODES. SRC stays as it was. Nothing in training
-# reads the budget (the teaching schedule has its own length), so the extended runs follow the
-# same schedule a run of the larger budget follows; only the episodes drawn after the resume
-# point differ (the env's stream is keyed on it, docs/students.md).
-# Usage: SRC=ablation_s1_hard_execute NAME=s1_hard_ldpd_default EPISODES=20000 ALGOS=ldpd \
-#          SCENARIO=1 DENSITY=hard EXTRA="<SRC's own overrides, without train.episodes>" \
+# presence marks a run done, then run SRC's own sweep command (its overrides, read from its
+# multirun.yaml, so none can be forgotten) with train.episodes=EPISODES: each run resumes from
+# its last checkpoint. SRC stays as it was. Nothing in training reads the budget (the teaching
+# schedule has its own length), so the extended runs follow the schedule a run of the larger
+# budget follows; only the episodes drawn after the resume point differ (the env's stream is
+# keyed on it, docs/students.md).
+# Usage: SRC=ablation_s1_hard_execute NAME=s1_hard_ldpd_default EPISODES=20000 \
 #          experiments/extend_sweep.sh          (rerun to resume; the copy is made once)
-set -u
+set -eu
 cd "$(dirname "$0")/.."
+export LITELLM_LOCAL_MODEL_COST_MAP=True MPLBACKEND=Agg SDL_AUDIODRIVER=dummy WANDB_MODE=disabled OMP_NUM_THREADS=1
 : "${SRC:?SRC=... (a finished sweep under outputs/study)}" "${NAME:?NAME=...}" "${EPISODES:?EPISODES=...}"
+[[ $EPISODES =~ ^[1-9][0-9]*$ ]] || { echo "EPISODES=$EPISODES: a positive whole number of episodes" >&2; exit 2; }
 src=outputs/study/$SRC dst=outputs/study/$NAME
-[ -d "$src" ] || { echo "SRC=$SRC: no directory $src" >&2; exit 2; }
+[ -f "$src/multirun.yaml" ] || { echo "SRC=$SRC: $src/multirun.yaml not found (not a sweep directory)" >&2; exit 2; }
+mapfile -t overrides < <(.venv/bin/python - "$src/multirun.yaml" <<'EOF'
+import sys
+from omegaconf import OmegaConf
+for o in OmegaConf.load(sys.argv[1]).hydra.overrides.task:
+    if not o.startswith("train.episodes="):
+        print(o)
+EOF
+)
 if [ ! -d "$dst" ]; then
-  mkdir -p "$dst"
+  tmp=$dst.partial; rm -rf "$tmp"; mkdir -p "$tmp"  # renamed when complete: a cut copy is redone
+  n=0
   for run in "$src"/*/; do
     [ -f "$run/checkpoints/last.pt" ] || continue
-    cp -r "$run" "$dst/"
-    rm -f "$dst/$(basename "$run")"/eval*.json
+    cp -r "$run" "$tmp/"; rm -f "$tmp/$(basename "$run")"/eval*.json; n=$((n + 1))
   done
-  echo "# extended from $SRC to $EPISODES episodes on $(date -u '+%F %H:%M') UTC" > "$dst/EXTENDED.txt"
+  [ $n -gt 0 ] || { rm -rf "$tmp"; echo "SRC=$SRC: no run with checkpoints/last.pt in $src" >&2; exit 2; }
+  echo "# $n runs extended from $SRC to $EPISODES episodes on $(date -u '+%F %H:%M') UTC" > "$tmp/EXTENDED.txt"
+  mv "$tmp" "$dst"
 fi
-EXTRA="${EXTRA:-} train.episodes=$EPISODES" NAME=$NAME exec experiments/population_study.sh
+exec .venv/bin/python -m ldpd.run -m "${overrides[@]}" "train.episodes=$EPISODES" \
+  hydra/launcher=population "hydra.sweep.dir=$dst"

@@ -694,10 +694,10 @@ def ablation_sets(runs) -> list[dict]:
                 arms = [{**r, "method": own} for r, own, p in split if p == f"train.episodes={n}"]
                 # an arm carried on to the paper's budget (experiments/extend_sweep.sh) is the
                 # arm again over these episodes: not a control of itself
+                armed = {a["method"] for a in arms}
                 ctrl = [{**r, "method": own, "curve": [row for row in r["curve"]
                                                        if float(row["episode"]) <= n]}
-                        for r, own, p in split
-                        if p == "" and own not in {a["method"] for a in arms}]
+                        for r, own, p in split if p == "" and own not in armed]
                 if arms and ctrl:
                     out.append({"scenario": s, "density": d, "budget": n,
                                 **_factor_shared(arms, ctrl)})

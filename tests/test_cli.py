@@ -109,6 +109,18 @@ def test_resume_continues_metrics(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "ran with env.remove_exited=False, this run says env.remove_exited=True" in r.stderr
     assert "add env.remove_exited=false" in r.stderr
+    # nor does any other setting that shapes the run (a forgotten override on resume): the
+    # learning rate and the teaching length are named with the values to add back
+    r = cli("ldpd.run", "experiment=smoke", "train.episodes=6", f"resume={first}", SHORT,
+            "algo.lr=0.001", "teaching.episodes=7", f"hydra.run.dir={tmp_path}/fifth",
+            cwd=tmp_path)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert "ran with algo.lr=0.0005, teaching.episodes=3, this run says algo.lr=0.001, teaching.episodes=7" in r.stderr
+    assert "add algo.lr=0.0005 teaching.episodes=3 to go on" in r.stderr
+    # while how it is run and logged may change
+    sixth = train(tmp_path, "sixth", "train.episodes=6", f"resume={first}", SHORT,
+                  "train.progress=none", "record.train_every=0", "env.workers=2")
+    assert [int(r["episode"]) for r in rows(sixth)] == [0, 3, 6]
 
 
 def test_resume_bad_path_is_one_clear_line(tmp_path):

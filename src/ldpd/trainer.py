@@ -182,6 +182,44 @@ def run_teacher(cfg):
     return make_teacher(cfg.teacher, cfg.safety, int(cfg.seed))
 
 
+# What a resumed run may change (prefixes of dotted keys): its budget, and how it is executed
+# and logged. Nothing here draws from the run's random streams or enters its updates.
+RESUME_MAY_CHANGE = ("train.episodes", "train.max_minutes", "train.progress", "resume",
+                     "checkpoint", "driver", "dilu", "experiment", "logger", "record", "threads",
+                     "device", "env.workers", "env.parallel", "teacher.timeout_s",
+                     "teacher.round_timeout_s", "teacher.num_retries", "teacher.retry_backoff_s",
+                     "teacher.breaker_failures", "teacher.breaker_cooldown_s",
+                     "teacher.setup_failures", "teacher.concurrency", "teacher.cache_dir",
+                     "teacher.cache_mode", "teacher.api_base", "teacher.api_key_env",
+                     "teacher.max_requests", "teacher.tools_warn_after")
+
+
+def resume_may_change(key: str) -> bool:
+    return any(key == p or key.startswith(p + ".") for p in RESUME_MAY_CHANGE)
+
+
+def flat_config(c: dict, prefix: str = "") -> dict:
+    """A nested config as {dotted key: leaf value} (an empty dict is a leaf)."""
+    out = {}
+    for k, v in c.items():
+        if isinstance(v, dict) and v:
+            out.update(flat_config(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def override_value(v) -> str:
+    """A config value as a Hydra command-line override writes it."""
+    if isinstance(v, bool):
+        return str(v).lower()
+    if v is None:
+        return "null"
+    if isinstance(v, (list, tuple)):
+        return "[" + ",".join(override_value(x) for x in v) + "]"
+    return str(v)
+
+
 class Trainer:
     """One run: its config, run directory, students, schedule, RNG streams, evaluations,
     loggers, recorder and checkpoints. Alone (``Trainer(cfg, run_dir).train()``) it builds its
@@ -270,20 +308,22 @@ class Trainer:
         log.info("resumed from %s at episode %d", path, self.episode)
 
     def _check_same_run(self, path: str, before: dict) -> None:
-        """Settings a run cannot change halfway (its curve would mix two experiments): a
-        default changed since the checkpoint was written (eval.deterministic in the sixth
-        session, env.speed_limit in the fourth, env.remove_exited in the seventh) would otherwise
-        do that silently."""
-        def fixed(c: dict) -> dict:  # configs without eval.deterministic evaluated argmax
-            return {"eval.deterministic": bool((c.get("eval") or {}).get("deterministic", True)),
-                    **{f"env.{k}": run_env_value(c, k) for k in RUN_ENV_KEYS},
-                    "scenario": c.get("scenario"), "density": c.get("density")}
+        """Every setting that shapes the run must be the one it began with (its curve would
+        mix two experiments): a forgotten override on resume, or a default changed since the
+        checkpoint was written (eval.deterministic in the sixth session, env.speed_limit in the
+        fourth, env.remove_exited in the seventh), would otherwise do that silently. Only the
+        budget and how the run is executed and logged (``RESUME_MAY_CHANGE``) may differ; a key
+        the checkpoint's config lacks (added since) is compared where its old value is known."""
+        now = OmegaConf.to_container(self.cfg, resolve=True, enum_to_str=True)
 
-        was, is_ = fixed(before), fixed(OmegaConf.to_container(self.cfg, resolve=True))
-        bad = [k for k in was if was[k] != is_[k]]
+        def known(c: dict) -> dict:  # configs without these keys ran with the old behaviour
+            return {"eval.deterministic": bool((c.get("eval") or {}).get("deterministic", True)),
+                    **{f"env.{k}": run_env_value(c, k) for k in RUN_ENV_KEYS}}
+
+        was, is_ = {**flat_config(before), **known(before)}, {**flat_config(now), **known(now)}
+        bad = [k for k in was if k in is_ and was[k] != is_[k] and not resume_may_change(k)]
         if bad:
-            fix = " ".join(f"{k}={str(was[k]).lower() if isinstance(was[k], bool) else was[k]}"
-                           for k in bad)
+            fix = " ".join(f"{k}={override_value(was[k])}" for k in bad)
             raise ValueError(f"resume={path!r} ran with "
                              + ", ".join(f"{k}={was[k]}" for k in bad) + ", this run says "
                              + ", ".join(f"{k}={is_[k]}" for k in bad)

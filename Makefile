@@ -16,6 +16,8 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python pyproject.toml requirements/litellm.txt
 	$(BIN)/pip install -q --require-hashes --no-deps -r requirements/litellm.txt
 	$(BIN)/pip install -q -e ".[test]"
+	# the C simulation frame (ldpd.sim.cframe): built once here, else on first use
+	$(BIN)/python -c "from ldpd.sim import cframe; cframe.build()" || echo "the C frame was not built: the numpy frame will run"
 	touch $(STAMP)
 
 install: $(STAMP)

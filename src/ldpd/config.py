@@ -232,6 +232,12 @@ def check(cfg: Any) -> None:
             "action is executed at the step it labels; asynchronous labels need "
             "teaching.execute=student")
     use_tools_value(t.use_tools)
+    from ldpd.sim.cframe import kernel  # the environment's LDPD_SIM_KERNEL, before any work
+
+    try:
+        kernel()
+    except ValueError as e:
+        raise ExperimentConfigError(str(e)) from None
     if not t.epsilon < 1:
         raise ExperimentConfigError(f"teacher.epsilon={t.epsilon!r}: must be in [0, 1)")
     if t.max_requests is not None and t.max_requests < 0:

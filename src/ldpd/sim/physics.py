@@ -44,6 +44,7 @@ from ldpd.envs.config import HV_PARAMS as DEFAULT_HV_PARAMS
 from ldpd.envs.scene import HV
 from ldpd.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, N_ACTIONS, SLOWER
 
+from . import cframe
 from . import xp as X
 from .xp import ns
 
@@ -737,6 +738,8 @@ def _apply_actions_inplace(st: SimState, actions) -> None:
         return
     rows = st.agent_vehicle[alive]
     act = a[alive]
+    if xp is np and cframe.apply_actions(st, rows, act):
+        return
     mask = xp.zeros(st.n, dtype=bool)
     mask[rows] = True
     _follow_road(st, mask)  # ControlledVehicle.act starts with follow_road
@@ -1111,10 +1114,18 @@ def step_frame(state: SimState, dt: float | None = None) -> SimState:
     Meta-actions are not applied here: see :func:`apply_actions` / :func:`step_decision`."""
     st = state.copy()
     dt = st.dt if dt is None else float(dt)
-    _act_inplace(st)
-    _step_inplace(st, dt)
+    _frame(st, dt)
     st.t += dt
     return st
+
+
+def _frame(st: SimState, dt: float) -> None:
+    """One frame in place: the C frame for numpy states where it is built (the same bits), the
+    array code otherwise (torch states, ``LDPD_SIM_KERNEL=numpy``)."""
+    if st.xp is np and cframe.frame(st, dt):
+        return
+    _act_inplace(st)
+    _step_inplace(st, dt)
 
 
 def _step_decision_inplace(st: SimState, actions, on_frame=None, before_exit=None) -> None:
@@ -1123,8 +1134,7 @@ def _step_decision_inplace(st: SimState, actions, on_frame=None, before_exit=Non
     tracks its metrics and computes the rewards)."""
     _apply_actions_inplace(st, actions)
     for _ in range(st.frames):
-        _act_inplace(st)
-        _step_inplace(st, st.dt)
+        _frame(st, st.dt)
         st.t += st.dt
         if on_frame is not None:
             on_frame(st)

@@ -12,6 +12,8 @@ import time
 import numpy as np
 import torch
 
+from ldpd.sim import cframe
+from ldpd.sim import physics as P
 from ldpd.sim.batched import BatchedMergeEnv
 from ldpd.sim.workers import WorkerBatchedEnv
 
@@ -108,3 +110,40 @@ def bench_batched(args) -> None:
     frames = 20_000 * 100
     print(f"paper budget (20 000 episodes x 100 decisions = {frames:,} env-steps) at "
           f"{best:,.0f}/s: {frames / best / 60:.1f} min of simulation per run")
+
+
+def frame_us(config: dict, num_envs: int, frames: int, seed: int = 0) -> float:
+    """Microseconds per simulation frame (``physics._frame``) of a batched state, full scene."""
+    env = BatchedMergeEnv(config, num_envs=num_envs, seed=seed)
+    st = env.st.copy()
+    P._frame(st, st.dt)  # the C frame's first call builds its struct and buffers
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        P._frame(st, st.dt)
+    return 1e6 * (time.perf_counter() - t0) / frames
+
+
+@section("frame")
+def bench_frame(args) -> None:
+    """The simulation frame in C (ldpd.sim.cframe) against the array code, in the same run: one
+    frame alone, and whole decisions (meta-actions, 3 frames, observations, rewards, PET)."""
+    torch.set_num_threads(1)
+    if cframe.load() is None:
+        print("== frame: the C frame is not built here (see the log line); nothing to compare ==")
+        return
+    base = {"scenario": 2, "density": "hard", "terminate_on": "never"}
+    print("== simulation frame: C (ldpd.sim.cframe) vs the array code, scenario 2 hard, "
+          "terminate_on=never, one process ==")
+    print(f"{'':<44}{'array code':>12}{'C frame':>12}{'x':>8}")
+    for B in (1, 8, 64, 1024):
+        n = max(20, min(2000, 40_000 // B))
+        with cframe.array_code():
+            slow = frame_us(base, B, max(10, n // 10))
+        fast = frame_us(base, B, n)
+        print(f"{f'one frame, B={B} (us)':<44}{slow:>12.0f}{fast:>12.0f}{slow / fast:>8.1f}")
+    for B in (8, 64, 1024):
+        steps = max(20, min(args.steps, 100 * 1024 // B))
+        with cframe.array_code():
+            slow = batched_steps_per_s(base, B, max(10, steps // 4))
+        fast = batched_steps_per_s(base, B, steps)
+        print(f"{f'decisions/s, B={B}':<44}{slow:>12.0f}{fast:>12.0f}{fast / slow:>8.1f}")

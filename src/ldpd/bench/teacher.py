@@ -150,6 +150,17 @@ def bench_population(K: int = 12, scenario: int = 2, density: str = "hard", num_
 
 @section("teacher")
 def bench_teacher(args) -> None:
-    bench_vectorised(steps=max(20, min(100, args.steps // 15)), repeat=1)
+    from ldpd.sim import cframe
+
+    steps = max(20, min(100, args.steps // 15))
+    if cframe.load() is not None:  # the same teacher with the array code's frame, for the ratio
+        with cframe.array_code():
+            slow = bench_vectorised(steps=steps, repeat=1, reference=False, quiet=True)
+        fast = bench_vectorised(steps=steps, repeat=1, reference=False, quiet=True)
+        print(f"vectorised teacher, scenario 2 hard, 8 envs: "
+              f"{slow['vectorised_s_per_episode']:.4f} s/episode with the array code's frame, "
+              f"{fast['vectorised_s_per_episode']:.4f} with the C frame "
+              f"({slow['vectorised_s_per_episode'] / fast['vectorised_s_per_episode']:.1f}x)")
+    bench_vectorised(steps=steps, repeat=1)
     for K in (3, 12):
         bench_population(K, steps=max(20, min(50, args.steps // 30)))

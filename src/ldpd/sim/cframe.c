@@ -518,12 +518,13 @@ static int step(const Frame *f)
     return collisions(f);
 }
 
-/* One frame in place: Road.act() then Road.step(dt). Returns 0, or -1 when out of memory. */
-int ldpd_frame(const Frame *f)
+/* n frames in place, each Road.act() then Road.step(dt). Returns 0, or -1 when out of memory. */
+int ldpd_frame(const Frame *f, int64_t n)
 {
     if (f->B * f->N == 0) return 0;
-    if (act(f)) return -1;
-    return step(f);
+    for (int64_t k = 0; k < n; k++)
+        if (act(f) || step(f)) return -1;
+    return 0;
 }
 
 /* MDPVehicle.act(action) for the alive agents (physics._apply_actions_inplace after its

@@ -147,7 +147,7 @@ def load():
         return None
     try:
         lib = ctypes.CDLL(str(build()))
-        lib.ldpd_frame.argtypes = [ctypes.POINTER(_Frame)]
+        lib.ldpd_frame.argtypes = [ctypes.POINTER(_Frame), _I]
         lib.ldpd_frame.restype = ctypes.c_int
         lib.ldpd_apply_actions.argtypes = [ctypes.POINTER(_Frame)] + [_P] * 2 + [_I, _P, _I] \
             + [_P] * 2
@@ -327,15 +327,15 @@ def apply_actions(st, rows: np.ndarray, acts: np.ndarray) -> bool:
 _CODES: dict = {}
 
 
-def frame(st, dt: float) -> bool:
-    """One frame of ``st`` (a numpy SimState) in place; False if the C frame is not available
-    (nothing done)."""
+def frame(st, dt: float, n: int = 1) -> bool:
+    """``n`` frames of ``st`` (a numpy SimState) in place; False if the C frame is not
+    available (nothing done). ``st.t`` is the caller's."""
     lib = _lib if _tried else load()
     if lib is None or _off:
         return False
     fr = _frame_struct(st)
     fr.dt = dt
     _bind(st, fr)
-    if lib.ldpd_frame(ctypes.byref(fr)) != 0:
+    if lib.ldpd_frame(ctypes.byref(fr), n) != 0:
         raise MemoryError("the C simulation frame could not allocate its tables")
     return True

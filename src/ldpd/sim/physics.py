@@ -1133,11 +1133,15 @@ def _step_decision_inplace(st: SimState, actions, on_frame=None, before_exit=Non
     after the last one, before vehicles past the road's end leave (where ``MergeEnv.step``
     tracks its metrics and computes the rewards)."""
     _apply_actions_inplace(st, actions)
-    for _ in range(st.frames):
-        _frame(st, st.dt)
-        st.t += st.dt
-        if on_frame is not None:
-            on_frame(st)
+    if on_frame is None and st.xp is np and cframe.frame(st, st.dt, st.frames):
+        for _ in range(st.frames):  # the frames in one call; the clock as the loop below
+            st.t += st.dt
+    else:
+        for _ in range(st.frames):
+            _frame(st, st.dt)
+            st.t += st.dt
+            if on_frame is not None:
+                on_frame(st)
     st.step += 1
     if before_exit is not None:
         before_exit(st)

@@ -172,6 +172,8 @@ def _static(st):
     lane table per (hv, obstacles) key)."""
     from . import physics as P
 
+    if P.HV != 1:  # cframe.c reads kind == 1 as an HV
+        raise RuntimeError(f"cframe.c assumes HV == 1 (ldpd.envs.scene.HV is {P.HV})")
     lt, hp = st.lanes, st.hv
     key = (hp, float(st.dt), *(tuple(np.asarray(getattr(st, n), dtype=float).tolist())
                                for n in ("obj_x", "obj_y", "obj_heading", "obj_length",

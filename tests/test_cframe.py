@@ -127,3 +127,24 @@ def test_a_bad_kernel_setting_stops_a_run_in_one_line(tmp_path):
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert "LDPD_SIM_KERNEL='fortran': allowed values are auto, c, numpy" in r.stderr
     assert not (tmp_path / "run" / "metrics.csv").exists()
+
+
+def test_arrays_held_elsewhere_keep_their_values():
+    """The C frame writes in place only while nothing but the state holds its arrays: an array
+    or a view kept by other code (a recorded trajectory) keeps the values it had, as with the
+    array code's new arrays."""
+    env = BatchedMergeEnv({"scenario": 2, "density": "hard"}, num_envs=2, seed=0)
+    st = env.st.copy()
+    P._frame(st, st.dt)
+    held, view = st.x, st.speed.reshape(2, -1)
+    before = held.copy(), view.copy()
+    for _ in range(3):
+        P._frame(st, st.dt)
+    assert np.array_equal(held, before[0]) and np.array_equal(view, before[1])
+    assert not np.array_equal(st.x, before[0])
+    # and alone, the state's frames write into the same buffers
+    del held, view
+    P._frame(st, st.dt)
+    ident = id(cframe._cache(st).buf[0])
+    P._frame(st, st.dt)
+    assert id(cframe._cache(st).buf[0]) == ident

@@ -22,6 +22,7 @@ import logging
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -227,6 +228,8 @@ def _buffers(st):
     if old is not None and all(getattr(st, f).base is old[0] for f in _F64 + ("impact",)) \
             and all(getattr(st, f).base is old[1] for f in _I64) \
             and all(getattr(st, f).base is old[2] for f in _BOOL):
+        if _exclusive(st, old):
+            return old  # nobody else can see the arrays change: the frame writes in place
         d, i, b = (a.copy() for a in old)
     else:
         d = np.empty(len(_F64) * n + 2 * n)
@@ -248,6 +251,28 @@ def _buffers(st):
         setattr(st, f, b[k * n:(k + 1) * n])
     cache.buf = (d, i, b)
     return d, i, b
+
+
+# References to a buffer when only the state holds it: the cache's tuple, the state's views
+# (impact among the floats), the local name in _exclusive and getrefcount's argument; to each
+# view: the state's attribute and the argument.
+_OWN = (1 + len(_F64) + 1 + 2, 1 + len(_I64) + 2, 1 + len(_BOOL) + 2)
+
+
+def _exclusive(st, bufs) -> bool:
+    """Whether no one but the state holds its arrays or a view of their buffers (then writing
+    in place is what making new arrays would look like to every other piece of code)."""
+    d_, i_, b_ = bufs
+    if (sys.getrefcount(d_), sys.getrefcount(i_), sys.getrefcount(b_)) != _OWN:
+        return False
+    d = st.__dict__
+    for f in _ALL:
+        if sys.getrefcount(d[f]) != 2:
+            return False
+    return True
+
+
+_ALL = _F64 + ("impact",) + _I64 + _BOOL
 
 
 def _const(st, name: str, dtype) -> int:

@@ -67,10 +67,10 @@ class _StateCache:
     """What the C frame keeps on a state between frames: its buffers, its struct, pointers to
     the arrays it only reads. Not a field: ``SimState.copy()`` starts without it."""
 
-    __slots__ = ("buf", "ident", "fr", "const")
+    __slots__ = ("buf", "ident", "fr", "const", "bound")
 
     def __init__(self):
-        self.buf = self.ident = self.fr = None
+        self.buf = self.ident = self.fr = self.bound = None
         self.const = {}
 
 
@@ -295,16 +295,24 @@ def _frame_struct(st) -> "_Frame":
     if cache.fr is not None and all(a is b for a, b in zip(cache.ident, ident)):
         return cache.fr
     proto, _ = _static(st)
-    cache.ident, cache.fr = ident, _Frame.from_buffer_copy(proto)
+    cache.ident, cache.fr, cache.bound = ident, _Frame.from_buffer_copy(proto), None
     return cache.fr
 
 
 def _bind(st, fr) -> None:
     """Point the struct at the state's arrays (rebinding the state to fresh buffers)."""
     n = st.n
+    cache = _cache(st)
+    held = cache.buf
+    d, i, b = _buffers(st)
+    if cache.buf is held and cache.bound == id(d):  # in place: the struct points there already
+        fr.length = _const(st, "length", np.float64)
+        fr.width = _const(st, "width", np.float64)
+        fr.kind = _const(st, "kind", np.int8)
+        return
+    cache.bound = id(d)  # not d itself: a reference would count against _exclusive
     fr.B = st.nb
     fr.N = n // st.nb
-    d, i, b = _buffers(st)
     pd, pi, pb = _ptr(d), _ptr(i), _ptr(b)
     k = 8 * n
     fr.x = pd

@@ -16,8 +16,9 @@ $(BIN)/python:
 $(STAMP): $(BIN)/python pyproject.toml requirements/litellm.txt
 	$(BIN)/pip install -q --require-hashes --no-deps -r requirements/litellm.txt
 	$(BIN)/pip install -q -e ".[test]"
-	# the C simulation frame (ldpd.sim.cframe): built once here, else on first use
-	$(BIN)/python -c "from ldpd.sim import cframe; cframe.build()" || echo "the C frame was not built: the numpy frame will run"
+	# ldpd's C sources (ldpd.native: the simulation frame, the teacher's rounding): built once
+	# here, else on first use; without a compiler the numpy code runs
+	$(BIN)/python -c "from ldpd import native; from ldpd.sim import cframe; from ldpd.teacher import vectorised as v; native.build(cframe.SOURCE); native.build(v._PYROUND)" || echo "ldpd's C code was not built: the numpy code will run"
 	touch $(STAMP)
 
 install: $(STAMP)

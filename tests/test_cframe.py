@@ -109,11 +109,11 @@ def test_without_a_compiler_the_array_code_runs_and_says_so(tmp_path):
     assert none.returncode == 0, none.stderr
     assert none.stdout.split() == ["x", x_c, "c", "False"]
     assert "the C simulation frame is not available" in none.stderr
-    assert "numpy frame runs" in none.stderr
+    assert "the numpy code runs" in none.stderr
     forced = _run(STEP, tmp_path / "forced", CC="false", PATH="/nonexistent",
                   LDPD_SIM_KERNEL="c")
     assert forced.returncode != 0
-    assert "LDPD_SIM_KERNEL=c: the C frame cannot be built" in forced.stderr
+    assert "LDPD_SIM_KERNEL=c: the C simulation frame cannot be built" in forced.stderr
     off = _run(STEP, tmp_path / "off", LDPD_SIM_KERNEL="numpy")
     assert off.stdout.split() == ["x", x_c, "c", "False"]
     assert not (tmp_path / "off" / "cache").exists()

@@ -30,11 +30,13 @@ import numpy as np
 import pytest
 
 from ldpd.bench.teacher import drive_states
+from ldpd.teacher import vectorised
 from ldpd.teacher.vectorised import (
     VectorisedSafetyChecker,
     VectorisedTeacher,
     decide_batch,
     pyround,
+    pyround_array,
     stack_scenes,
     teacher_probs_batch,
 )
@@ -137,7 +139,12 @@ def test_pyround_is_python_round():
         ref = np.array([round(float(a), nd) for a in v])
         assert np.array_equal(mine, ref)
         assert np.array_equal(np.signbit(mine), np.signbit(ref))
+        # the numpy arithmetic (no compiler) gives the same bits as the C one (pyround.c)
+        assert np.array_equal(pyround_array(v, nd), mine)
+        assert np.array_equal(np.signbit(pyround_array(v, nd)), np.signbit(mine))
     assert np.isnan(pyround(np.array([math.nan]), 1)[0]) and pyround(np.array([math.inf]), 1)[0] == math.inf
+    assert pyround(np.array([[1.25, 2.35]]), 1).shape == (1, 2)
+    assert vectorised._native_round[0] is not None  # the C rounding ran (gcc is here)
 
 
 def test_teacher_probs_batch_is_teacher_probs():

@@ -232,7 +232,7 @@ def check(cfg: Any) -> None:
             "action is executed at the step it labels; asynchronous labels need "
             "teaching.execute=student")
     use_tools_value(t.use_tools)
-    from ldpd.sim.cframe import kernel  # the environment's LDPD_SIM_KERNEL, before any work
+    from ldpd.native import kernel  # the environment's LDPD_SIM_KERNEL, before any work
 
     try:
         kernel()

@@ -3,11 +3,10 @@
 :func:`frame` steps a :class:`~ldpd.sim.physics.SimState` one frame in place, as
 ``_act_inplace`` then ``_step_inplace`` do, and :func:`apply_actions` applies the CAVs'
 meta-actions, when the compiled frame is available; each returns False otherwise and the caller
-runs the array code (inside ``with array_code():`` too, to check one against the other). The library is compiled on first use with
-the system's C compiler (``$CC``, else ``cc`` / ``gcc``) into ``$LDPD_CACHE_DIR`` (default
-``~/.cache/ldpd``), keyed by the source's hash, so an edit rebuilds it; ``make install`` builds
-it once. No compiler, a failed build or ``LDPD_SIM_KERNEL=numpy`` keep the array code (one log
-line says why). Torch states (``env.device=cuda``) always take the array code.
+runs the array code (inside ``with array_code():`` too, to check one against the other). The
+library is built by :mod:`ldpd.native` (the system's compiler, first use or ``make install``).
+No compiler, a failed build or ``LDPD_SIM_KERNEL=numpy`` keep the array code (one log line
+says why). Torch states (``env.device=cuda``) always take the array code.
 
 Why: at the shapes the platform runs (8 envs in training, the Safety Checker's rollouts) a
 frame of the array code is ~450 numpy calls on arrays of ~100 rows, i.e. call overhead.
@@ -17,22 +16,15 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import hashlib
-import logging
-import os
-import shutil
-import subprocess
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-log = logging.getLogger("ldpd")
+from ldpd import native
 
 SOURCE = Path(__file__).with_name("cframe.c")
-FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
-KERNELS = ("auto", "c", "numpy")
+kernel = native.kernel  # LDPD_SIM_KERNEL
 
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
@@ -97,70 +89,27 @@ def array_code():
         _off -= 1
 
 
-def kernel() -> str:
-    k = os.environ.get("LDPD_SIM_KERNEL", "auto")
-    if k not in KERNELS:
-        raise ValueError(f"LDPD_SIM_KERNEL={k!r}: allowed values are {', '.join(KERNELS)}")
-    return k
-
-
-def _compiler() -> str | None:
-    for cand in (os.environ.get("CC"), "cc", "gcc"):
-        if cand and shutil.which(cand):
-            return cand
-    return None
-
-
 def build(dest_dir: Path | None = None) -> Path:
     """Compile ``cframe.c`` (if its library is not there yet); returns the library's path."""
-    src = SOURCE.read_bytes()
-    tag = hashlib.sha256(src + " ".join(FLAGS).encode()).hexdigest()[:16]
-    dest_dir = Path(dest_dir or os.environ.get("LDPD_CACHE_DIR")
-                    or Path.home() / ".cache" / "ldpd")
-    lib = dest_dir / f"cframe-{tag}.so"
-    if lib.exists():
-        return lib
-    cc = _compiler()
-    if cc is None:
-        raise RuntimeError("no C compiler (set CC, or install cc / gcc)")
-    dest_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".so", dir=dest_dir)
-    os.close(fd)
-    try:
-        r = subprocess.run([cc, *FLAGS, "-o", tmp, str(SOURCE), "-lm"], capture_output=True,
-                           text=True)
-        if r.returncode != 0:
-            raise RuntimeError(f"{cc} failed: {r.stderr.strip()[-500:]}")
-        os.replace(tmp, lib)  # atomic: concurrent builds (test workers) each write their own
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return lib
+    return native.build(SOURCE, dest_dir)
+
+
+def _setup(lib) -> None:
+    lib.ldpd_frame.argtypes = [ctypes.POINTER(_Frame), _I]
+    lib.ldpd_frame.restype = ctypes.c_int
+    lib.ldpd_apply_actions.argtypes = [ctypes.POINTER(_Frame)] + [_P] * 2 + [_I, _P, _I] \
+        + [_P] * 2
+    lib.ldpd_apply_actions.restype = None
+    if lib.ldpd_frame_abi() != ctypes.sizeof(_Frame):
+        raise RuntimeError("cframe.c and cframe.py disagree on the Frame layout")
 
 
 def load():
     """The compiled library, or None (the reason logged once)."""
     global _lib, _tried
-    if _tried:
-        return _lib
-    _tried = True
-    if kernel() == "numpy":
-        return None
-    try:
-        lib = ctypes.CDLL(str(build()))
-        lib.ldpd_frame.argtypes = [ctypes.POINTER(_Frame), _I]
-        lib.ldpd_frame.restype = ctypes.c_int
-        lib.ldpd_apply_actions.argtypes = [ctypes.POINTER(_Frame)] + [_P] * 2 + [_I, _P, _I] \
-            + [_P] * 2
-        lib.ldpd_apply_actions.restype = None
-        if lib.ldpd_frame_abi() != ctypes.sizeof(_Frame):
-            raise RuntimeError("cframe.c and cframe.py disagree on the Frame layout")
-        _lib = lib
-    except (OSError, RuntimeError) as e:
-        if kernel() == "c":
-            raise RuntimeError(f"LDPD_SIM_KERNEL=c: the C frame cannot be built: {e}") from e
-        log.warning("the C simulation frame is not available (%s); the numpy frame runs "
-                    "(same results, slower)", e)
+    if not _tried:
+        _tried = True
+        _lib = native.load(SOURCE, "the C simulation frame", _setup)
     return _lib
 
 

@@ -38,9 +38,11 @@ them by an ulp on ~1e-3 of the inputs).
 
 from __future__ import annotations
 
+import ctypes
 import math
 import time
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -84,7 +86,33 @@ _ROLE = {"main": ROLE_MAIN, "ramp": ROLE_RAMP, "merge": ROLE_MERGE}
 _SPLIT = 134217729.0  # 2**27 + 1 (Veltkamp split)
 
 
+_PYROUND = Path(__file__).with_name("pyround.c")
+_native_round = []  # [library or None], loaded on first use
+
+
 def pyround(x, ndigits: int) -> np.ndarray:
+    """``round(float(v), ndigits)`` for every element (``pyround.c`` where it is built: the
+    same arithmetic in one call; else :func:`pyround_array`)."""
+    if not _native_round:
+        from ldpd import native
+
+        def setup(lib):
+            lib.ldpd_pyround.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64,
+                                         ctypes.c_double]
+            lib.ldpd_pyround.restype = None
+
+        _native_round.append(native.load(_PYROUND, "the C rounding of the teacher", setup))
+    lib = _native_round[0]
+    if lib is None:
+        return pyround_array(x, ndigits)
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    out = np.empty_like(x)
+    lib.ldpd_pyround(x.__array_interface__["data"][0], out.__array_interface__["data"][0],
+                     x.size, 10.0 ** int(ndigits))
+    return out
+
+
+def pyround_array(x, ndigits: int) -> np.ndarray:
     """``round(float(v), ndigits)`` for every element, exactly as Python computes it.
 
     Python rounds the exact binary value half-to-even and returns the double nearest to the

@@ -5,8 +5,8 @@
  * overhead: ~450 calls a frame. Here a frame is one call, and the vehicles are taken one by one
  * in row order, as highway-env does (which is why the abort rule needs no special care).
  *
- * Built by ldpd.sim.cframe with the system's C compiler (-O2 -ffp-contract=off: no fused
- * multiply-add, so products and sums round as numpy's do). Floating-point comparisons follow
+ * Built by ldpd.native with the system's C compiler (-O2 -ffp-contract=off: no fused
+ * multiply-add, so products and sums round as numpy's do); loaded by ldpd.sim.cframe. Floating-point comparisons follow
  * numpy's maximum / minimum / clip, argmin (first minimum) and remainder.
  */
 #include <math.h>

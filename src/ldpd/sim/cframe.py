@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from ldpd import native
+from ldpd.vocab import FASTER, LANE_LEFT, LANE_RIGHT, SLOWER
 
 SOURCE = Path(__file__).with_name("cframe.c")
 kernel = native.kernel  # LDPD_SIM_KERNEL
@@ -170,7 +171,8 @@ def _static(st):
 
 
 def _buffers(st):
-    """Fresh buffers holding the state's arrays, and the state rebound to views of them."""
+    """The buffers the frame writes: the state's own while only it holds them (written in
+    place), else fresh ones holding its arrays, the state rebound to views of them."""
     n = st.n
     cache = _cache(st)
     old = cache.buf
@@ -249,7 +251,7 @@ def _frame_struct(st) -> "_Frame":
 
 
 def _bind(st, fr) -> None:
-    """Point the struct at the state's arrays (rebinding the state to fresh buffers)."""
+    """Point the struct at the buffers of :func:`_buffers` (unchanged when written in place)."""
     n = st.n
     cache = _cache(st)
     held = cache.buf
@@ -289,8 +291,6 @@ def apply_actions(st, rows: np.ndarray, acts: np.ndarray) -> bool:
     lib = _lib if _tried else load()
     if lib is None or _off:
         return False
-    from ldpd.vocab import FASTER, LANE_LEFT, LANE_RIGHT, SLOWER
-
     fr = _frame_struct(st)
     _bind(st, fr)
     rows = np.ascontiguousarray(rows, dtype=np.int64)
@@ -299,16 +299,12 @@ def apply_actions(st, rows: np.ndarray, acts: np.ndarray) -> bool:
     si = st.speed_index
     if not (si.dtype == np.int64 and si.flags.c_contiguous):
         si = st.speed_index = np.ascontiguousarray(si, dtype=np.int64)
-    codes = _CODES.get("codes")
-    if codes is None:
-        codes = _CODES["codes"] = np.array([FASTER, SLOWER, LANE_LEFT, LANE_RIGHT],
-                                           dtype=np.int64)
     lib.ldpd_apply_actions(ctypes.byref(fr), _ptr(rows), _ptr(acts), rows.shape[0], ts,
-                           st.target_speeds.shape[0], _ptr(si), _ptr(codes))
+                           st.target_speeds.shape[0], _ptr(si), _ptr(_CODES))
     return True
 
 
-_CODES: dict = {}
+_CODES = np.array([FASTER, SLOWER, LANE_LEFT, LANE_RIGHT], dtype=np.int64)  # cframe.c's order
 
 
 def frame(st, dt: float, n: int = 1) -> bool:

@@ -1,0 +1,6 @@
+- experiment=paper
+- algo=maacktr
+- scenario=2
+- density=hard
+- seed=2000
+- train.progress=log

@@ -18,7 +18,7 @@ $(STAMP): $(BIN)/python pyproject.toml requirements/litellm.txt
 	$(BIN)/pip install -q -e ".[test]"
 	# ldpd's C sources (ldpd.native: the simulation frame, the teacher's rounding): built once
 	# here, else on first use; without a compiler the numpy code runs
-	$(BIN)/python -c "from ldpd import native; from ldpd.sim import cframe; from ldpd.teacher import vectorised as v; native.build(cframe.SOURCE); native.build(v._PYROUND)" || echo "ldpd's C code was not built: the numpy code will run"
+	$(BIN)/python -c "from ldpd import native; [native.build(s) for s in native.sources()]" || echo "ldpd's C code was not built: the numpy code will run"
 	touch $(STAMP)
 
 install: $(STAMP)

@@ -363,3 +363,22 @@ def test_device_cuda_without_a_gpu_fails_clearly(tmp_path):
             cwd=tmp_path)
     assert r.returncode == 2 and "device='cuda'" in r.stderr and "no GPU" in r.stderr
     assert "Traceback" not in r.stderr and not (tmp_path / "bad" / "metrics.csv").exists()
+
+
+def test_an_old_config_is_read_as_it_ran():
+    """ldpd.legacy: keys an old config lacks are what it ran with (the report's labels and
+    resume='s same-run check read them), and present keys are as written."""
+    from ldpd.legacy import run_values
+
+    old = {"env": {"num_envs": 1, "overrides": {"speed_limit": 25}}, "eval": {}, "train": {}}
+    v = run_values(old)
+    assert v["train.update_schedule"] == "episode"  # one env: one update per episode
+    assert v["eval.deterministic"] is True  # argmax before the sampled default
+    assert v["env.speed_limit"] == 25.0 and v["env.remove_exited"] is True
+    assert run_values({"env": {"num_envs": 8}})["train.update_schedule"] == "batch"
+    new = {"env": {"num_envs": 1, "speed_limit": 30.0, "remove_exited": False},
+           "eval": {"deterministic": False}, "train": {"update_schedule": "batch"}}
+    assert {k: run_values(new)[k] for k in ("train.update_schedule", "eval.deterministic",
+                                            "env.speed_limit", "env.remove_exited")} == \
+        {"train.update_schedule": "batch", "eval.deterministic": False,
+         "env.speed_limit": 30.0, "env.remove_exited": False}

@@ -30,6 +30,7 @@ import numpy as np
 import pytest
 
 from ldpd.bench.teacher import drive_states
+from ldpd import native
 from ldpd.teacher import vectorised
 from ldpd.teacher.vectorised import (
     VectorisedSafetyChecker,
@@ -143,8 +144,10 @@ def test_pyround_is_python_round():
         assert np.array_equal(pyround_array(v, nd), mine)
         assert np.array_equal(np.signbit(pyround_array(v, nd)), np.signbit(mine))
     assert np.isnan(pyround(np.array([math.nan]), 1)[0]) and pyround(np.array([math.inf]), 1)[0] == math.inf
-    assert pyround(np.array([[1.25, 2.35]]), 1).shape == (1, 2)
-    assert vectorised._native_round[0] is not None  # the C rounding ran (gcc is here)
+    assert pyround(np.array([[1.25, 2.35]]), 1).shape == (1, 2) and pyround(2.675, 2) == 2.67
+    assert pyround(2.675, 2).shape == ()  # a scalar stays one, as with the numpy version
+    # the C rounding ran (gcc is here)
+    assert native.load(vectorised._PYROUND, "", vectorised._declare_pyround) is not None
 
 
 def test_teacher_probs_batch_is_teacher_probs():

@@ -2,10 +2,9 @@
 system's C compiler on first use and loaded with ctypes.
 
 ``build(source)`` compiles one ``.c`` file into ``$LDPD_CACHE_DIR`` (default ``~/.cache/ldpd``),
-keyed by the source's and the flags' hash, so an edit rebuilds it; ``make install`` builds them
-once. The compiler is ``$CC``, else ``cc`` / ``gcc``. ``-ffp-contract=off``: no fused
+keyed by the source's and the flags' hash, so an edit rebuilds it. The compiler is ``$CC``, else ``cc`` / ``gcc``. ``-ffp-contract=off``: no fused
 multiply-add, so products and sums round as numpy's do (the C code gives the array code's
-bits). ``LDPD_SIM_KERNEL`` (``kernel()``): ``auto`` (the default: C where it builds, else the
+bits); ``make install`` builds every one (``sources()``). ``LDPD_SIM_KERNEL`` (``kernel()``): ``auto`` (the default: C where it builds, else the
 array code with one warning), ``c`` (stop if it cannot be built), ``numpy`` (the array code).
 """
 
@@ -67,10 +66,26 @@ def build(source: Path, dest_dir: Path | None = None) -> Path:
     return lib
 
 
+def sources() -> list[Path]:
+    """Every C source of the package (what ``make install`` builds)."""
+    return sorted(Path(__file__).parent.rglob("*.c"))
+
+
+_loaded: dict = {}  # source -> library or None: built, loaded and declared once per process
+
+
 def load(source: Path, what: str, setup=None):
     """``source``'s library (``setup(lib)`` declares its functions), or None where
-    ``LDPD_SIM_KERNEL=numpy`` or it cannot be built (the reason logged once, by the caller's
-    single call: callers cache the result)."""
+    ``LDPD_SIM_KERNEL=numpy`` or it cannot be built (the reason logged once). Cached per
+    process."""
+    try:  # the hot path (every simulation frame): one dict lookup
+        return _loaded[source]
+    except KeyError:
+        lib = _loaded[source] = _load(Path(source), what, setup)
+        return lib
+
+
+def _load(source: Path, what: str, setup):
     if kernel() == "numpy":
         return None
     try:
@@ -78,7 +93,7 @@ def load(source: Path, what: str, setup=None):
         if setup is not None:
             setup(lib)
         return lib
-    except (OSError, RuntimeError) as e:
+    except (OSError, RuntimeError, AttributeError) as e:  # AttributeError: a missing symbol
         if kernel() == "c":
             raise RuntimeError(f"LDPD_SIM_KERNEL=c: {what} cannot be built: {e}") from e
         log.warning("%s is not available (%s); the numpy code runs (same results, slower)",

@@ -30,7 +30,6 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
-import functools
 import json
 import math
 import re
@@ -40,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from ldpd.envs.config import RUN_ENV_KEYS, run_env_value
+from ldpd.legacy import LEGACY, get
 
 SCENARIOS = (1, 2)
 DENSITIES = ("easy", "medium", "hard")
@@ -115,25 +115,6 @@ def _config(d: Path) -> dict | None:
     return None
 
 
-def _get(cfg: dict, path: str):
-    v = cfg
-    for part in path.split("."):
-        if not isinstance(v, dict) or part not in v:
-            return None
-        v = v[part]
-    return v
-
-
-# what a config written before a key existed ran with (train.update_schedule: one update
-# per batch, which differs from the default only with env.num_envs > 1)
-LEGACY = {"train.update_schedule": lambda cfg: "batch" if (_get(cfg, "env.num_envs") or 1) > 1
-          else "episode",
-          # before env.speed_limit (fourth session) the lanes had highway-env's 20 m/s, and
-          # before env.remove_exited (seventh) vehicles left at the road's end, unless
-          # env.overrides said otherwise
-          **{f"env.{k}": functools.partial(run_env_value, key=k) for k in RUN_ENV_KEYS}}
-
-
 ENV_KEYS = tuple(f"env.{k}" for k in RUN_ENV_KEYS)
 
 
@@ -152,21 +133,21 @@ def variant_suffix(cfg: dict, name: str) -> str:
             applies = name == "ldpd" or not key.startswith(("teacher.", "teaching."))
         if not applies:
             continue
-        v = _get(cfg, key)
+        v = get(cfg, key)
         if v is None and key in LEGACY:
             v = LEGACY[key](cfg)
-        if key == "train.update_schedule" and _get(cfg, "env.num_envs") == 1:
+        if key == "train.update_schedule" and get(cfg, "env.num_envs") == 1:
             continue  # with one env both schedules are one update per episode
         if v is not None and v != default:
             extra.append(f"{key}={v}")
     # any other change to the env itself (e.g. env.overrides.duration=10) is another experiment
-    overrides = _get(cfg, "env.overrides") or {}
+    overrides = get(cfg, "env.overrides") or {}
     extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides) if k not in RUN_ENV_KEYS]
     return f"[{','.join(extra)}]" if extra else ""
 
 
 def method_name(cfg: dict) -> str:
-    name = str(_get(cfg, "algo.name"))
+    name = str(get(cfg, "algo.name"))
     return name + variant_suffix(cfg, name)
 
 
@@ -196,7 +177,7 @@ def _again_run(run: dict, path: Path) -> dict:
     cfg = copy.deepcopy(run["cfg"])
     cfg.setdefault("eval", {})["deterministic"] = bool(
         result.get("deterministic", path.name == "eval_argmax.json"))
-    name = str(_get(cfg, "algo.name"))
+    name = str(get(cfg, "algo.name"))
     method = (name + variant_suffix(cfg, name) + evaluated_apart(run["cfg"], result.get("remove_exited"))
               if run["cfg"] else run["method"])
     return {**run, "eval": result, "cfg": cfg, "curve": None, "final_from": path.name,
@@ -245,12 +226,12 @@ def load_runs(paths) -> list[dict]:
                 runs += [_again_run(run, p) for p in _again_files(d)]
     # runs of several budgets in one report: each budget but the largest is its own row (one
     # budget, e.g. all of a reproduce at budget=quarter, needs no label)
-    budgets = {_get(r["cfg"], "train.episodes") for r in runs if r["kind"] == "train"}
+    budgets = {get(r["cfg"], "train.episodes") for r in runs if r["kind"] == "train"}
     budgets.discard(None)
     if len(budgets) > 1:
         top = max(budgets)
         for r in runs:
-            n = _get(r["cfg"], "train.episodes") if r["kind"] == "train" else None
+            n = get(r["cfg"], "train.episodes") if r["kind"] == "train" else None
             if n is not None and n != top:
                 m = r["method"]
                 tag = f"train.episodes={n}"

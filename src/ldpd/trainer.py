@@ -30,7 +30,7 @@ from torchrl.collectors import Collector
 from torchrl.modules import MaskedCategorical, ProbabilisticActor
 
 from ldpd.config import ExperimentConfigError, env_overrides
-from ldpd.envs.config import RUN_ENV_KEYS, run_env_value
+from ldpd.legacy import run_values
 from ldpd.environment import (base_env, make_env, make_policy, record_transform,
                               teacher_transform)
 from ldpd.evaluation import run_episode_groups, run_episodes, student_act, summarise
@@ -198,17 +198,6 @@ def resume_may_change(key: str) -> bool:
     return any(key == p or key.startswith(p + ".") for p in RESUME_MAY_CHANGE)
 
 
-def flat_config(c: dict, prefix: str = "") -> dict:
-    """A nested config as {dotted key: leaf value} (an empty dict is a leaf)."""
-    out = {}
-    for k, v in c.items():
-        if isinstance(v, dict) and v:
-            out.update(flat_config(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 def override_value(v) -> str:
     """A config value as a Hydra command-line override writes it."""
     if isinstance(v, bool):
@@ -313,14 +302,10 @@ class Trainer:
         checkpoint was written (eval.deterministic in the sixth session, env.speed_limit in the
         fourth, env.remove_exited in the seventh), would otherwise do that silently. Only the
         budget and how the run is executed and logged (``RESUME_MAY_CHANGE``) may differ; a key
-        the checkpoint's config lacks (added since) is compared where its old value is known."""
-        now = OmegaConf.to_container(self.cfg, resolve=True, enum_to_str=True)
-
-        def known(c: dict) -> dict:  # configs without these keys ran with the old behaviour
-            return {"eval.deterministic": bool((c.get("eval") or {}).get("deterministic", True)),
-                    **{f"env.{k}": run_env_value(c, k) for k in RUN_ENV_KEYS}}
-
-        was, is_ = {**flat_config(before), **known(before)}, {**flat_config(now), **known(now)}
+        the checkpoint's config lacks (added since) is compared where ``ldpd.legacy`` knows
+        what it ran with."""
+        was = run_values(before)
+        is_ = run_values(OmegaConf.to_container(self.cfg, resolve=True, enum_to_str=True))
         bad = [k for k in was if k in is_ and was[k] != is_[k] and not resume_may_change(k)]
         if bad:
             fix = " ".join(f"{k}={override_value(was[k])}" for k in bad)

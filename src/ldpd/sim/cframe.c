@@ -50,7 +50,7 @@ typedef struct {
     const Frame *f;
     int64_t BN, K;        /* vehicles, vehicles + objects (global object index space) */
     double *ox, *oy, *oc, *os, *ov, *ovx, *ovy; /* [K] */
-    double *S, *LAT;      /* [L, K] */
+    double *S;            /* [L, K]: longitudinal coordinates on every lane */
     uint8_t *on;          /* [L, K] */
     double *free_, *gap0, *x0e; /* [BN] */
 } Ctx;
@@ -289,7 +289,7 @@ static int act(const Frame *f)
     c.f = f;
     c.BN = BN;
     c.K = K;
-    double *buf = malloc(sizeof(double) * (7 * K + 2 * L * K + 3 * BN));
+    double *buf = malloc(sizeof(double) * (7 * K + L * K + 3 * BN));
     uint8_t *on = malloc((size_t)(L * K));
     if (!buf || !on) {
         free(buf);
@@ -297,8 +297,8 @@ static int act(const Frame *f)
         return -1;
     }
     c.ox = buf; c.oy = c.ox + K; c.oc = c.oy + K; c.os = c.oc + K; c.ov = c.os + K;
-    c.ovx = c.ov + K; c.ovy = c.ovx + K; c.S = c.ovy + K; c.LAT = c.S + L * K;
-    c.free_ = c.LAT + L * K; c.gap0 = c.free_ + BN; c.x0e = c.gap0 + BN; c.on = on;
+    c.ovx = c.ov + K; c.ovy = c.ovx + K; c.S = c.ovy + K;
+    c.free_ = c.S + L * K; c.gap0 = c.free_ + BN; c.x0e = c.gap0 + BN; c.on = on;
     for (int64_t g = 0; g < K; g++) {
         int veh = g < BN;
         double h = veh ? f->heading[g] : f->obj_h[g - BN];
@@ -317,7 +317,6 @@ static int act(const Frame *f)
             double s, r;
             local(f, l, c.ox[g], c.oy[g], &s, &r);
             c.S[l * K + g] = s;
-            c.LAT[l * K + g] = r;
             c.on[l * K + g] = (fabs(r) <= half) && (lo <= s) && (s < hi) &&
                               (g >= BN || f->present[g]);
         }

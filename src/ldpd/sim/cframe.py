@@ -74,8 +74,6 @@ def _cache(st) -> _StateCache:
     return c
 
 
-_lib = None
-_tried = False
 _off = 0  # > 0 inside array_code(): the array code runs (to check one against the other)
 
 
@@ -107,11 +105,7 @@ def _setup(lib) -> None:
 
 def load():
     """The compiled library, or None (the reason logged once)."""
-    global _lib, _tried
-    if not _tried:
-        _tried = True
-        _lib = native.load(SOURCE, "the C simulation frame", _setup)
-    return _lib
+    return native.load(SOURCE, "the C simulation frame", _setup)
 
 
 def _ptr(a: np.ndarray) -> int:
@@ -288,7 +282,7 @@ def _bind(st, fr) -> None:
 def apply_actions(st, rows: np.ndarray, acts: np.ndarray) -> bool:
     """The alive agents' meta-actions (vehicle ``rows``, actions ``acts``, both int64) in
     place; False if the C frame is not available (nothing done)."""
-    lib = _lib if _tried else load()
+    lib = load()
     if lib is None or _off:
         return False
     fr = _frame_struct(st)
@@ -310,7 +304,7 @@ _CODES = np.array([FASTER, SLOWER, LANE_LEFT, LANE_RIGHT], dtype=np.int64)  # cf
 def frame(st, dt: float, n: int = 1) -> bool:
     """``n`` frames of ``st`` (a numpy SimState) in place; False if the C frame is not
     available (nothing done). ``st.t`` is the caller's."""
-    lib = _lib if _tried else load()
+    lib = load()
     if lib is None or _off:
         return False
     fr = _frame_struct(st)

@@ -47,6 +47,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ldpd import native
 from ldpd.envs.scene import CAV, HV, Scene
 from ldpd.sim import physics as P
 from ldpd.teacher.enhancer import ACTIONS, EnhancerConfig, geometry
@@ -87,29 +88,26 @@ _SPLIT = 134217729.0  # 2**27 + 1 (Veltkamp split)
 
 
 _PYROUND = Path(__file__).with_name("pyround.c")
-_native_round = []  # [library or None], loaded on first use
+
+
+def _declare_pyround(lib) -> None:
+    lib.ldpd_pyround.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64,
+                                 ctypes.c_double]
+    lib.ldpd_pyround.restype = None
 
 
 def pyround(x, ndigits: int) -> np.ndarray:
     """``round(float(v), ndigits)`` for every element (``pyround.c`` where it is built: the
     same arithmetic in one call; else :func:`pyround_array`)."""
-    if not _native_round:
-        from ldpd import native
-
-        def setup(lib):
-            lib.ldpd_pyround.argtypes = [ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int64,
-                                         ctypes.c_double]
-            lib.ldpd_pyround.restype = None
-
-        _native_round.append(native.load(_PYROUND, "the C rounding of the teacher", setup))
-    lib = _native_round[0]
+    lib = native.load(_PYROUND, "the C rounding of the teacher", _declare_pyround)
     if lib is None:
         return pyround_array(x, ndigits)
+    shape = np.shape(x)
     x = np.ascontiguousarray(x, dtype=np.float64)
     out = np.empty_like(x)
     lib.ldpd_pyround(x.__array_interface__["data"][0], out.__array_interface__["data"][0],
                      x.size, 10.0 ** int(ndigits))
-    return out
+    return out.reshape(shape)
 
 
 def pyround_array(x, ndigits: int) -> np.ndarray:

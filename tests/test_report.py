@@ -17,6 +17,9 @@ def _run(root, name, method, seed, reward, success, scenario=1, density="easy", 
     d.mkdir(parents=True)
     cfg = {"algo": {"name": method}, "scenario": scenario, "density": density, "seed": seed,
            "env": {"num_envs": 8, "speed_limit": 30.0, "remove_exited": False}, "train": {"update_schedule": "batch"},
+           # every config since the sixth session says how it evaluated; one without the key
+           # played the argmax (ldpd.legacy)
+           "eval": {"deterministic": False},
            "teaching": {"execute": "teacher"}, **cfg_extra}
     (d / "config.yaml").write_text(yaml.safe_dump(cfg))
     (d / "eval.json").write_text(json.dumps({
@@ -301,3 +304,15 @@ def test_dilu_rows_per_env_and_model(tmp_path):
     assert ("| 1 | DiLu-style (driver=dilu[env.remove_exited=True], ldpd_expert/v1) | "
             "90% (n=1) / 96% |") in text
     assert "| 1 | DiLu-style (driver=dilu, ldpd_expert/v1) | 100% (n=1) / 96% |" in text
+
+
+def test_a_config_from_before_a_key_is_labelled_by_what_it_ran_with():
+    from ldpd.report import method_name
+
+    today = {"algo": {"name": "maa2c"}, "env": {"num_envs": 8, "speed_limit": 30.0,
+                                                "remove_exited": False},
+             "train": {"update_schedule": "batch"}, "eval": {"deterministic": False}}
+    assert method_name(today) == "maa2c"
+    old = {"algo": {"name": "maa2c"}, "env": {"num_envs": 8}}  # before all three keys
+    assert method_name(old) == ("maa2c[env.speed_limit=20.0,env.remove_exited=True,"
+                                "eval.deterministic=True]")

@@ -99,6 +99,42 @@ def test_deadline_queued_requests_are_not_sent_and_keep_their_budget(fake_llm):
     assert wait_until(lambda: fake_llm.aborted == 2, 2.0)
 
 
+def test_straggler_rule_cuts_a_stall_at_a_multiple_of_the_median_latency(fake_llm):
+    """No round deadline at all: a 20 s stall is cut once it has been in flight factor x the
+    endpoint's median latency, as soon as STRAGGLER_WARMUP answers are known, and not before."""
+    from ldpd.teacher.llm import STRAGGLER_WARMUP
+
+    fake_llm.responder = lambda body: ({"stall": float(last(body).split()[1]), "text": "late"}
+                                       if last(body).startswith("stall") else {"text": "re " + last(body)})
+    c = client(fake_llm, timeout_s=30, straggler_factor=4.0, straggler_min_s=0.2)
+    assert c.straggler_limit() is None
+    # warm-up: 3 answers are too few to judge, so a 1.5 s answer is waited for
+    t0 = time.perf_counter()
+    out = c.complete_many([req("a"), req("stall 1.5"), req("b")])
+    assert time.perf_counter() - t0 >= 1.5 and [r.content for r in out] == ["re a", "late", "re b"]
+    assert c.stats.stragglers == 0 and c.straggler_limit() is None
+    c.complete_many([req(f"w{i}") for i in range(STRAGGLER_WARMUP)])
+    limit = c.straggler_limit()
+    import statistics
+    assert limit == max(0.2, 4.0 * statistics.median(c._latencies))
+    t0 = time.perf_counter()
+    out = c.complete_many([req("c"), req("stall 20"), req("d")])
+    elapsed = time.perf_counter() - t0
+    assert elapsed < 5.0, elapsed  # the stall would have held the round 20 s
+    assert [r.error for r in out] == [None, "deadline", None]
+    assert "straggler" in out[1].detail
+    assert c.stats.stragglers == 1 and c.stats.deadlines == 1 and c.stats.errors == {"deadline": 1}
+    assert c.stats_dict(prefix="teacher/")["teacher/stragglers"] == 1
+    assert wait_until(lambda: fake_llm.aborted == 1 and fake_llm.active == 0, 2.0)
+
+
+def test_straggler_settings_are_checked():
+    with pytest.raises(ValueError, match="straggler_factor must be > 1"):
+        LLMClient(MODEL, straggler_factor=0.5)
+    with pytest.raises(ValueError, match="straggler_min_s must be >= 0"):
+        LLMClient(MODEL, straggler_factor=3, straggler_min_s=-1)
+
+
 # ------------------------------------------------------------------------------------------------
 # circuit breaker
 # ------------------------------------------------------------------------------------------------

@@ -567,3 +567,28 @@ def test_query_modes_ask_only_some_cavs(fake_llm):
     assert (req, expert) == (n, 0)
     with pytest.raises(ValueError, match="query"):
         Teacher({"model": "openai/fake", "query": "sometimes"})
+
+
+def test_query_modes_leave_the_react_experts_labels_unchanged():
+    """With the expert through the ReAct loop, `conflict` and `every_k` cut the requests and
+    keep every label: a CAV that does not ask takes expert_action, which is what the expert
+    would have answered."""
+    from ldpd.teacher.teacher import Teacher
+
+    scenes = [env_scene(scenario=sc, cavs=6, hvs=3, seed=seed, steps=steps)
+              for sc in (1, 2) for seed, steps in ((0, 3), (1, 5), (2, 10))]
+
+    def run(**kw):
+        t = Teacher({"model": "ldpd_expert/v1", **kw}, seed=0)
+        ds = [t.decide(sc) for sc in scenes]
+        return ds, t.stats_dict()
+
+    every, st_every = run()
+    for kw in ({"query": "conflict"}, {"query": "every_k", "query_k": 5}):
+        ds, st = run(**kw)
+        for a, b in zip(every, ds):
+            assert (a.action == b.action).all() and (a.probs == b.probs).all() and (a.valid == b.valid).all()
+        assert st["teacher/requests"] < st_every["teacher/requests"], kw
+        assert st["teacher/expert_answers"] > 0 and st_every["teacher/expert_answers"] == 0
+        cavs = st_every["teacher/cav_decisions"]
+        assert st["teacher/cav_decisions"] == cavs

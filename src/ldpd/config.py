@@ -242,6 +242,12 @@ def check(cfg: Any) -> None:
         raise ExperimentConfigError(f"teacher.epsilon={t.epsilon!r}: must be in [0, 1)")
     if t.max_requests is not None and t.max_requests < 0:
         raise ExperimentConfigError(f"teacher.max_requests={t.max_requests!r}: must be >= 0")
+    if t.round_timeout_s is not None and not t.round_timeout_s > 0:
+        raise ExperimentConfigError(f"teacher.round_timeout_s={t.round_timeout_s!r}: must be > 0 or null (no deadline)")
+    if t.straggler_factor is not None and not t.straggler_factor > 1:
+        raise ExperimentConfigError(f"teacher.straggler_factor={t.straggler_factor!r}: must be > 1 or null (off)")
+    if not t.straggler_min_s >= 0:
+        raise ExperimentConfigError(f"teacher.straggler_min_s={t.straggler_min_s!r}: must be >= 0")
     _check_nested(t.enhancer, EnhancerConfig, "teacher.enhancer")
     _check_nested(t.expert, ExpertConfig, "teacher.expert")
     s = cfg.safety

@@ -191,7 +191,8 @@ RESUME_MAY_CHANGE = ("train.episodes", "train.max_minutes", "train.progress", "r
                      "teacher.breaker_failures", "teacher.breaker_cooldown_s",
                      "teacher.setup_failures", "teacher.concurrency", "teacher.cache_dir",
                      "teacher.cache_mode", "teacher.api_base", "teacher.api_key_env",
-                     "teacher.max_requests", "teacher.tools_warn_after")
+                     "teacher.max_requests", "teacher.tools_warn_after",
+                     "teacher.straggler_factor", "teacher.straggler_min_s")
 
 
 def resume_may_change(key: str) -> bool:

@@ -94,6 +94,9 @@ class TeacherConfig:
     setup_failures: Optional[int] = 3  # identical setup errors that stop the run (LLMSetupError)
     retry_backoff_s: float = 0.25
     dedupe: bool = True  # identical prompts within a round are sent once
+    # cut an attempt in flight > factor x the endpoint's median latency (deadline); None: off
+    straggler_factor: Optional[float] = None
+    straggler_min_s: float = 0.25
     # the ReAct planner
     max_turns: int = 4
     use_tools: Union[bool, str] = "auto"  # true | false | auto (USE_TOOLS)

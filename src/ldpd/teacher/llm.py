@@ -34,7 +34,9 @@ Guarantees:
   import so litellm never tries to download its price map.
 * Misbehaving endpoints cannot hold a round: ``round_timeout_s`` is a deadline for the whole
   round (requests still running are cancelled, their HTTP requests aborted, and they fail as
-  ``deadline``); a circuit breaker stops sending for ``breaker_cooldown_s`` after
+  ``deadline``); with ``straggler_factor`` a request in flight longer than that many times the
+  endpoint's recent median latency is cut the same way, so a stall costs a multiple of a normal
+  answer, not the whole deadline; a circuit breaker stops sending for ``breaker_cooldown_s`` after
   ``breaker_failures`` consecutive endpoint failures (``circuit_open``, no request made), then
   lets one probe through; identical prompts within a round are sent once (``deduplicated``).
 * Setup errors (``connection_refused``, ``no_provider``, ``auth``, ``context_overflow``) are the
@@ -53,11 +55,13 @@ from __future__ import annotations
 
 import asyncio
 import atexit
+import collections
 import concurrent.futures
 import copy
 import json
 import logging
 import math
+import statistics
 import os
 import random
 import re
@@ -103,6 +107,9 @@ CACHE_MODES = ("readwrite", "read", "replay", "off")
 GUARD_SLACK_S = 0.5
 #: at the round deadline, how long cancelled requests get to unwind (close their connections)
 CANCEL_GRACE_S = 0.5
+#: successful answers the straggler rule needs before it cuts anything, and how many it keeps
+STRAGGLER_WARMUP = 8
+STRAGGLER_HISTORY = 64
 #: cap of the exponential retry backoff (seconds)
 MAX_BACKOFF_S = 8.0
 
@@ -258,6 +265,7 @@ class LLMStats:
     timeouts: int = 0
     budget_exhausted: int = 0  # requests refused because max_requests was reached
     deadlines: int = 0  # requests still unanswered at the round deadline (cancelled)
+    stragglers: int = 0  # of these, cut by the straggler rule before the deadline
     circuit_open: int = 0  # requests refused by the open circuit breaker (no call made)
     breaker_opens: int = 0  # times the circuit breaker opened
     deduplicated: int = 0  # duplicates of a prompt already in the round (answered by its one call)
@@ -629,8 +637,10 @@ class _Job:
     sent: bool = False  # passed the breaker and went out (or is about to)
     in_flight: bool = False  # an attempt is awaiting the endpoint right now
     ticket: str | None = None  # the breaker's "pass" / "probe" for this request
-    deadline: bool = False  # cancelled by the round deadline
+    deadline: bool = False  # cancelled by the round deadline (or as a straggler)
+    straggler: bool = False  # cut by the straggler rule, before the round deadline
     t0: float = 0.0
+    attempt_t0: float = 0.0  # start of the attempt in flight (retries and backoff excluded)
     result: LLMResponse | None = None  # set as soon as the answer is known (before the cache write)
 
 
@@ -681,6 +691,11 @@ class LLMClient:
             8 s, jittered down by up to 25 %).
         dedupe: send identical requests of one round (same cache key) once; every duplicate gets
             a copy of that answer (counted in ``deduplicated``).
+        straggler_factor: cut an attempt that has been in flight longer than this many times the
+            median latency of the endpoint's last successful answers (at least
+            ``straggler_min_s``, once ``STRAGGLER_WARMUP`` answers are known): it is cancelled
+            and fails as ``deadline`` (counted in ``stragglers`` too). ``None`` = off.
+        straggler_min_s: the least time in flight the straggler rule cuts.
     """
 
     def __init__(
@@ -704,6 +719,8 @@ class LLMClient:
         setup_failures: int | None = 3,
         retry_backoff_s: float = 0.25,
         dedupe: bool = True,
+        straggler_factor: float | None = None,
+        straggler_min_s: float = 0.25,
     ) -> None:
         if cache_mode not in CACHE_MODES:
             raise ValueError(f"cache_mode must be one of {CACHE_MODES}, got {cache_mode!r}")
@@ -723,6 +740,10 @@ class LLMClient:
             raise ValueError("setup_failures must be >= 0 or None")
         if retry_backoff_s < 0:
             raise ValueError("retry_backoff_s must be >= 0")
+        if straggler_factor is not None and straggler_factor <= 1:
+            raise ValueError(f"straggler_factor must be > 1 or None, got {straggler_factor!r}")
+        if straggler_min_s < 0:
+            raise ValueError(f"straggler_min_s must be >= 0, got {straggler_min_s!r}")
         extra = dict(extra or {})
         bad = sorted(_FORBIDDEN_EXTRA & extra.keys())
         if bad:
@@ -748,6 +769,9 @@ class LLMClient:
         self.setup_failures = int(setup_failures) if setup_failures else None
         self.retry_backoff_s = float(retry_backoff_s)
         self.dedupe = bool(dedupe)
+        self.straggler_factor = None if straggler_factor is None else float(straggler_factor)
+        self.straggler_min_s = float(straggler_min_s)
+        self._latencies: collections.deque[float] = collections.deque(maxlen=STRAGGLER_HISTORY)
         self.stats = LLMStats()
         self._reserved = 0  # real calls started (budget accounting)
         self._warned: set[str] = set()
@@ -1136,17 +1160,13 @@ class LLMClient:
         tasks = {i: asyncio.ensure_future(self._one(job, sem)) for i, job in jobs.items()}
         t_start = time.perf_counter()
         try:
-            _, pending = await asyncio.wait(list(tasks.values()), timeout=self.round_timeout_s)
+            cut = await self._wait_round(tasks, jobs, t_start)
         except asyncio.CancelledError:
             for t in tasks.values():
                 t.cancel()
             raise
-        if pending:
-            for i, t in tasks.items():
-                if t in pending:
-                    jobs[i].deadline = True
-                    t.cancel()
-            await asyncio.wait(pending, timeout=CANCEL_GRACE_S)
+        if cut:
+            await asyncio.wait(cut, timeout=CANCEL_GRACE_S)
         answers: dict[int, LLMResponse] = {}
         for i, t in tasks.items():
             job = jobs[i]
@@ -1173,6 +1193,50 @@ class LLMClient:
             out.append(replace(src, tag=r.tag, tool_calls=copy.deepcopy(src.tool_calls)))
         return out
 
+    def straggler_limit(self) -> float | None:
+        """Seconds in flight after which an attempt is a straggler (``None``: rule off or not
+        enough answers seen yet)."""
+        if self.straggler_factor is None or len(self._latencies) < STRAGGLER_WARMUP:
+            return None
+        return max(self.straggler_min_s, self.straggler_factor * statistics.median(self._latencies))
+
+    async def _wait_round(self, tasks: dict[int, asyncio.Future], jobs: dict[int, _Job],
+                          t_start: float) -> set[asyncio.Future]:
+        """Wait for the round's tasks until all are done, cancelling those still running at the
+        round deadline and, with the straggler rule, each attempt in flight past its limit.
+        Returns the cancelled tasks."""
+        end = math.inf if self.round_timeout_s is None else t_start + self.round_timeout_s
+        pending = set(tasks.values())
+        cut: set[asyncio.Future] = set()
+        while pending:
+            limit = self.straggler_limit()
+            wake = end
+            if limit is not None:
+                for i, t in tasks.items():
+                    if t in pending and jobs[i].in_flight:
+                        wake = min(wake, jobs[i].attempt_t0 + limit)
+            # an attempt may start later in the round: look again at least every `limit` seconds
+            if limit is not None:
+                wake = min(wake, time.perf_counter() + limit)
+            timeout = None if wake == math.inf else max(wake - time.perf_counter(), 0.0)
+            _, pending = await asyncio.wait(pending, timeout=timeout, return_when=asyncio.FIRST_COMPLETED)
+            now = time.perf_counter()
+            for i, t in tasks.items():
+                if t not in pending:
+                    continue
+                job = jobs[i]
+                late = now >= end
+                straggler = (not late and limit is not None and job.in_flight
+                             and now - job.attempt_t0 >= limit)
+                if late or straggler:
+                    job.deadline, job.straggler = True, straggler
+                    if straggler:
+                        self.stats.stragglers += 1
+                    t.cancel()
+                    cut.add(t)
+            pending -= cut
+        return cut
+
     def _deadline(self, job: _Job, elapsed: float) -> LLMResponse:
         """A request still unanswered at the round deadline (its task was cancelled)."""
         if job.sent:
@@ -1180,6 +1244,10 @@ class LLMClient:
             self.stats.latency_s += max(time.perf_counter() - job.t0, 0.0)
         else:
             self._release(job)
+        if job.straggler:
+            return self._fail("deadline", job.request, elapsed,
+                              f"a straggler: in flight past {self.straggler_factor:g} x the endpoint's median "
+                              f"latency (cut at {self.straggler_limit():.2f} s; cancelled)")
         where = "in flight" if job.sent else "queued, never sent"
         return self._fail("deadline", job.request, elapsed,
                           f"no answer within the {self.round_timeout_s:.1f} s round deadline ({where}; cancelled)")
@@ -1230,9 +1298,11 @@ class LLMClient:
             attempt = 0
             while True:
                 job.in_flight = True
+                job.attempt_t0 = time.perf_counter()
                 try:
                     raw = await asyncio.wait_for(litellm.acompletion(**kwargs), self.attempt_guard_s)
                     job.in_flight = False
+                    self._latencies.append(time.perf_counter() - job.attempt_t0)
                     resp = self._parse(raw, request, time.perf_counter() - t0)
                     cat, detail = None, None
                 except asyncio.CancelledError:

@@ -178,6 +178,8 @@ class Teacher:
             breaker_cooldown_s=float(c["breaker_cooldown_s"]),
             setup_failures=c["setup_failures"],
             retry_backoff_s=float(c["retry_backoff_s"]),
+            straggler_factor=c["straggler_factor"],
+            straggler_min_s=float(c["straggler_min_s"]),
             dedupe=bool(c["dedupe"]),
         )
         self.enhancer = Enhancer(enhancer_cfg)
@@ -270,10 +272,11 @@ class Teacher:
                                reasoning=reasoning, plans=plans, proposed=np.where(alive, proposed, -1))
 
     def _asks(self, scene: Scene, rec) -> bool:
-        """Does this CAV ask the LLM now (``teacher.query``)? The expert model itself always
-        "asks": its answers are the expert's anyway."""
+        """Does this CAV ask the LLM now (``teacher.query``)? The expert through the ReAct loop
+        obeys it too: its answers equal ``expert_action``, so the labels stay the same and only
+        the requests change (what a setting saves, measured on the real pipeline)."""
         q = str(self.cfg["query"])
-        if q == "every" or self.is_expert:
+        if q == "every":
             return True
         if q == "conflict":
             return rec.role in ("ramp", "merge") or any(c.level != "safe" for c in rec.conflicts)

@@ -1,0 +1,48 @@
+"""Table of experiments/query_settings.sh's runs: requests per taught episode and the
+demo-budget outcome of each teacher.query setting (issue 11 item 4).
+
+    .venv/bin/python experiments/query_settings_table.py [outputs/query_settings]
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from pathlib import Path
+
+
+def row(run: Path) -> dict:
+    metrics = list(csv.DictReader((run / "metrics.csv").open()))
+    ev = json.loads((run / "eval.json").read_text())
+    taught = [r for r in metrics if r.get("teacher/decisions") not in (None, "")]
+    last = taught[-1] if taught else {}
+    cfg = (run / ".hydra" / "overrides.yaml").read_text() if (run / ".hydra" / "overrides.yaml").exists() else ""
+    episodes = next((int(line.split("=", 1)[1]) for line in cfg.splitlines()
+                     if "teaching.episodes=" in line), 150)
+
+    def f(k: str) -> float:
+        v = last.get(k, "")
+        return float(v) if v not in ("", None) else 0.0
+
+    return {"run": run.name, "requests": f("teacher/requests"), "expert_answers": f("teacher/expert_answers"),
+            "cav_decisions": f("teacher/cav_decisions"), "teacher_s": f("teacher/decide_s"),
+            "episodes": episodes, "wall_s": float(metrics[-1]["wall_s"]), "reward": ev["reward"],
+            "success": ev["success_rate"], "collision": ev["collision_rate"], "speed": ev["avg_speed"]}
+
+
+def main(root: str = "outputs/query_settings") -> None:
+    runs = sorted(p for p in Path(root).iterdir() if (p / "eval.json").exists())
+    print("| run | requests / taught episode | CAV decisions answered by the expert without a request | "
+          "teacher s / taught episode | training wall (s) | final reward | success | collision | m/s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for p in runs:
+        r = row(p)
+        n = r["episodes"]
+        share = r["expert_answers"] / r["cav_decisions"] if r["cav_decisions"] else 0.0
+        print(f"| {r['run']} | {r['requests'] / n:.1f} | {share:.0%} | {r['teacher_s'] / n:.3f} | "
+              f"{r['wall_s']:.0f} | {r['reward']:.2f} | {r['success']:.0%} | {r['collision']:.2f} | {r['speed']:.2f} |")
+
+
+if __name__ == "__main__":
+    main(*sys.argv[1:])

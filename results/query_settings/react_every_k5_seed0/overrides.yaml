@@ -1,0 +1,7 @@
+- experiment=demo
+- algo=ldpd
+- seed=0
+- record.enabled=false
+- teacher.engine=react
+- teacher.query=every_k
+- teacher.query_k=5

@@ -1,0 +1,6 @@
+- experiment=demo
+- algo=ldpd
+- seed=0
+- record.enabled=false
+- teacher.engine=react
+- teacher.query=every

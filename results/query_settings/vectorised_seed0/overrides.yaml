@@ -1,0 +1,5 @@
+- experiment=demo
+- algo=ldpd
+- seed=0
+- record.enabled=false
+- teacher.engine=auto

@@ -61,10 +61,10 @@ import copy
 import json
 import logging
 import math
-import statistics
 import os
 import random
 import re
+import statistics
 import threading
 import time
 from dataclasses import asdict, dataclass, field, replace

@@ -106,7 +106,8 @@ def test_straggler_rule_cuts_a_stall_at_a_multiple_of_the_median_latency(fake_ll
 
     fake_llm.responder = lambda body: ({"stall": float(last(body).split()[1]), "text": "late"}
                                        if last(body).startswith("stall") else {"text": "re " + last(body)})
-    c = client(fake_llm, timeout_s=30, straggler_factor=4.0, straggler_min_s=0.2)
+    # straggler_min_s=1: far above a normal answer (~0.1 s) even on a loaded machine
+    c = client(fake_llm, timeout_s=30, straggler_factor=4.0, straggler_min_s=1.0)
     assert c.straggler_limit() is None
     # warm-up: 3 answers are too few to judge, so a 1.5 s answer is waited for
     t0 = time.perf_counter()
@@ -116,7 +117,7 @@ def test_straggler_rule_cuts_a_stall_at_a_multiple_of_the_median_latency(fake_ll
     c.complete_many([req(f"w{i}") for i in range(STRAGGLER_WARMUP)])
     limit = c.straggler_limit()
     import statistics
-    assert limit == max(0.2, 4.0 * statistics.median(c._latencies))
+    assert limit == max(1.0, 4.0 * statistics.median(c._latencies))
     t0 = time.perf_counter()
     out = c.complete_many([req("c"), req("stall 20"), req("d")])
     elapsed = time.perf_counter() - t0

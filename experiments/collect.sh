@@ -12,7 +12,7 @@ cp "$src/.hydra/config.yaml" "$dst/config.yaml"
 cp "$src/.hydra/overrides.yaml" "$dst/overrides.yaml"
 if [ -f "$src/checkpoints/last.pt" ]; then mkdir -p "$dst/checkpoints"; cp "$src/checkpoints/last.pt" "$dst/checkpoints/"; fi
 wall=$(python3 -c "import csv,sys; r=list(csv.DictReader(open('$src/metrics.csv'))); print(round(float(r[-1]['wall_s'])))")
-seeds=$(python3 -c "import re; t=open('$src/.hydra/config.yaml').read(); m=re.search(r'^eval:\n(?:  .*\n)*?  seeds:\n((?:  - .*\n)+)', t, re.M); print(len(m.group(1).splitlines()) if m else '?')")
+seeds=$(.venv/bin/python -c "from omegaconf import OmegaConf; print(len(OmegaConf.load('$src/.hydra/config.yaml').eval.seeds))")
 # CODE_COMMIT=...: the commit whose tree the run started with (default: the one checked out now)
 { echo "# code: commit ${CODE_COMMIT:-$(git rev-parse --short HEAD)} tree ($(date -u +%F)); one core of the shared 2-core CPU"
   [ -n "$note" ] && echo "# $note"

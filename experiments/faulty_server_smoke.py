@@ -61,7 +61,7 @@ def run(out: Path, round_timeout_s: float | None, extra: list[str], timeout_s: f
                 f"teacher.round_timeout_s={'null' if round_timeout_s is None else round_timeout_s}",
                 "record.enabled=false", f"hydra.run.dir={out}", *extra]
         env = {**os.environ, "OMP_NUM_THREADS": "1", "WANDB_MODE": "disabled",
-               "LITELLM_LOCAL_MODEL_COST_MAP": "True", "OPENAI_API_KEY": "sk-fake"}
+               "LITELLM_LOCAL_MODEL_COST_MAP": "True"}  # openai/ + api_base: a dummy key is sent
         t0 = time.perf_counter()
         r = subprocess.run(args, cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout_s)
         wall = time.perf_counter() - t0

@@ -11,15 +11,17 @@ import json
 import sys
 from pathlib import Path
 
+from omegaconf import OmegaConf
+
 
 def row(run: Path) -> dict:
     metrics = list(csv.DictReader((run / "metrics.csv").open()))
     ev = json.loads((run / "eval.json").read_text())
     taught = [r for r in metrics if r.get("teacher/decisions") not in (None, "")]
     last = taught[-1] if taught else {}
-    cfg = (run / ".hydra" / "overrides.yaml").read_text() if (run / ".hydra" / "overrides.yaml").exists() else ""
-    episodes = next((int(line.split("=", 1)[1]) for line in cfg.splitlines()
-                     if "teaching.episodes=" in line), 150)
+    # a run directory has .hydra/config.yaml; its copy under results/ (collect.sh) config.yaml
+    cfg_file = next(p for p in (run / ".hydra" / "config.yaml", run / "config.yaml") if p.exists())
+    episodes = int(OmegaConf.load(cfg_file).teaching.episodes)
 
     def f(k: str) -> float:
         v = last.get(k, "")

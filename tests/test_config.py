@@ -172,6 +172,9 @@ def test_bad_typed_override_names_key_and_choices(hydra_conf, override, words):
     ("teaching.lambda0=-1", "teaching.lambda0=-1.0: must be >= 0"),
     ("teaching.extra_steps=rl", "teaching.extra_steps='rl': allowed values are full, kl"),
     ("algo.reward_type=team", "algo.reward_type=.team.: allowed values are local, global, regional"),
+    ("teacher.round_timeout_s=0", "teacher.round_timeout_s=0.0: must be > 0 or null"),
+    ("teacher.straggler_factor=1", "teacher.straggler_factor=1.0: must be > 1 or null"),
+    ("teacher.straggler_min_s=-1", "teacher.straggler_min_s=-1.0: must be >= 0"),
 ])
 def test_bad_value_fails_the_check(hydra_conf, override, match):
     with pytest.raises(ExperimentConfigError, match=match):
@@ -183,11 +186,13 @@ def test_teacher_from_config_reaches_every_part(hydra_conf):
 
     cfg = cfg_of("teacher=expert", "seed=7", "teacher.use_tools=false", "teacher.epsilon=0.02",
                  "teacher.enhancer.tie_s=2.5", "teacher.expert.min_gap=5", "safety.n_step=3",
-                 "teacher.max_turns=2", "teacher.temperature=0.25")
+                 "teacher.max_turns=2", "teacher.temperature=0.25", "teacher.straggler_factor=3",
+                 "teacher.straggler_min_s=0.5")
     t = Teacher.from_config(cfg.teacher, cfg.safety, int(cfg.seed))
     assert t.planner.use_tools is False and t.planner.max_turns == 2 and t.planner.n_step == 3
     assert t.epsilon == 0.02 and t.enhancer.cfg.tie_s == 2.5
     assert t.client.temperature == 0.25
+    assert t.client.straggler_factor == 3.0 and t.client.straggler_min_s == 0.5
     assert t.checker is not None and t.checker.n_step == 3
     # the checker's priority noise is seeded with the run's seed (safety.seed unset)
     assert t.checker.rng.random() == np.random.default_rng(7).random()

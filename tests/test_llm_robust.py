@@ -10,6 +10,7 @@ import logging
 import os
 import pickle
 import socket
+import statistics
 import threading
 import time
 
@@ -116,7 +117,6 @@ def test_straggler_rule_cuts_a_stall_at_a_multiple_of_the_median_latency(fake_ll
     assert c.stats.stragglers == 0 and c.straggler_limit() is None
     c.complete_many([req(f"w{i}") for i in range(STRAGGLER_WARMUP)])
     limit = c.straggler_limit()
-    import statistics
     assert limit == max(1.0, 4.0 * statistics.median(c._latencies))
     t0 = time.perf_counter()
     out = c.complete_many([req("c"), req("stall 20"), req("d")])

@@ -580,19 +580,18 @@ class RNGStreams:
         finally:
             self.save()
 
-    @contextlib.contextmanager
-    def torch_active(self):
-        """Only torch's streams (~4 us against ~130 us for all four): for code that draws from
-        nothing else, such as a policy's sampling."""
+    def multinomial(self, probs: torch.Tensor) -> torch.Tensor:
+        """``torch.multinomial(probs, 1, True)`` drawn from these torch streams only (~4 us
+        to swap against ~130 us for all four; no context manager: a population draws K
+        times a step)."""
         t, n, p, c = self.state
         torch.set_rng_state(t)
         if c is not None:
             torch.cuda.set_rng_state_all(c)
-        try:
-            yield
-        finally:
-            self.state = (torch.get_rng_state(), n, p,
-                          torch.cuda.get_rng_state_all() if c is not None else None)
+        out = torch.multinomial(probs, 1, True)
+        self.state = (torch.get_rng_state(), n, p,
+                      torch.cuda.get_rng_state_all() if c is not None else None)
+        return out
 
 
 class PopulationPolicy(TensorDictModuleBase):
@@ -661,8 +660,8 @@ class PopulationPolicy(TensorDictModuleBase):
         rows = probs.reshape(len(self.trainers), -1, probs.shape[-1])
         draws = []
         for k, t in enumerate(self.trainers):
-            with (t.rng.torch_active() if t.rng is not None else contextlib.nullcontext()):
-                draws.append(torch.multinomial(rows[k], 1, True).T)
+            draws.append((t.rng.multinomial(rows[k]) if t.rng is not None
+                          else torch.multinomial(rows[k], 1, True)).T)
         action = torch.cat(draws, 1).reshape(probs.shape[:-1])
         td.set(LOGITS, logits)
         td.set(ACTION, action)

@@ -4,8 +4,9 @@
 
 The same paper settings as a training run (``experiment=paper env.num_envs=8``, evaluation
 every 200 episodes and its MCAP recording included; MAA2C), each run ``--episodes`` long; the
-K runs differ by seed. Prints wall time, training frames/s and the ratio
-``K x wall(alone) / wall(population)``: how many separate runs' time a population saves.
+K runs differ by seed. Prints wall time, training frames/s, the ratio
+``K x wall(alone) / wall(population)`` (how many separate runs' time a population saves), the
+seconds of the runs' updates and the ceiling the updates put on that ratio.
 ``--device cuda`` puts students and simulator on the GPU (``bench.devicecheck`` runs this too).
 First, the population policy's step alone (K actors x 8 envs x 5 agent slots): the per-run loop
 against the stacked forward (``ldpd.students.networks.StackedActors``), in the same run.
@@ -20,6 +21,31 @@ from pathlib import Path
 from ldpd.config import compose_config
 
 from . import section
+
+
+class _UpdateClock:
+    """Seconds spent in ``Algorithm.update`` (the learner: every run's gradient steps)."""
+
+    def __init__(self):
+        self.seconds = 0.0
+
+    def __enter__(self):
+        from ldpd.students import algorithms
+
+        self._cls, self._orig = algorithms.Algorithm, algorithms.Algorithm.update
+
+        def timed(algo, *a, **kw):
+            t0 = time.perf_counter()
+            try:
+                return self._orig(algo, *a, **kw)
+            finally:
+                self.seconds += time.perf_counter() - t0
+
+        self._cls.update = timed
+        return self
+
+    def __exit__(self, *exc):
+        self._cls.update = self._orig
 
 
 def population_wall(k: int, episodes: int, device: str = "cpu", algo: str = "maa2c",
@@ -86,10 +112,16 @@ def bench_population(args) -> None:
           f"{fused:.2f} ms ({loop / fused:.1f}x)")
     print(f"population: MAA2C, experiment=paper env.num_envs=8, {episodes} episodes per run, "
           f"device={device}")
-    print(f"{'K':>4} {'wall s':>8} {'frames/s':>9} {'x alone':>8}")
-    base = None
+    print(f"{'K':>4} {'wall s':>8} {'frames/s':>9} {'x alone':>8} {'updates s':>10} "
+          f"{'ceiling':>8}")
+    base = upd = None
     for k in ks:
-        wall, frames = population_wall(k, episodes, device)
+        with _UpdateClock() as clock:
+            wall, frames = population_wall(k, episodes, device)
         if base is None:
-            base = wall / k
-        print(f"{k:>4} {wall:8.1f} {frames / wall:9.0f} {k * base / wall:8.2f}")
+            base, upd = wall / k, clock.seconds / k
+        # ceiling: the ratio if the K runs' updates cost K times one run's (on one CPU core
+        # they are compute-bound) and all the rest (simulator, policy, evaluations) cost what
+        # it costs one run alone: K x wall(alone) / (K x updates(alone) + the rest alone)
+        print(f"{k:>4} {wall:8.1f} {frames / wall:9.0f} {k * base / wall:8.2f} "
+              f"{clock.seconds:10.1f} {k * base / (k * upd + base - upd):8.2f}")

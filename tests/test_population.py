@@ -48,18 +48,21 @@ def _same_run(a: Path, b: Path) -> None:
 
 
 # MAPPO on the team reward and MAACKTR on the regional one (which the shared env then gives
-# every run) next to MAA2C on its own reward, each as it trains alone; LDPD on two seeds
+# every run) next to MAA2C on its own reward, each as it trains alone; LDPD on two seeds:
+# the teacher acting for 2 episodes, and the students acting while taught for 3, so the
+# second batch has one run taught and both sampling as their actors (the stacked forward)
 POPULATIONS = {"plain": [("maa2c", 0, []), ("mappo", 2000, ["algo.reward_type=global"]),
                          ("maacktr", 0, ["algo.reward_type=regional"])],
-               "ldpd": [("ldpd", 0, []), ("ldpd", 2021, [])]}
+               "ldpd": [("ldpd", 0, ["teaching.episodes=2"]),
+                        ("ldpd", 2021, ["teaching.execute=student"])]}
 
 
 @pytest.mark.parametrize("population", list(POPULATIONS))
 def test_a_population_of_every_algorithm_equals_the_runs_alone(tmp_path, population):
     """Five runs as two populations, each in one env of K x 2 envs, bit for bit as alone:
     MAA2C, MAPPO and MAACKTR (plain actors: one stacked forward for the three), and LDPD on
-    two seeds (the teacher acting: each run's own policy; the teacher's schedule and its
-    Safety Checker's noise per run)."""
+    two seeds (while a teacher acts: each run's own policy; once none does: the stacked
+    forward; the teacher's schedule and its Safety Checker's noise per run)."""
     runs = POPULATIONS[population]
     cfgs = [compose_config(BASE + [f"algo={a}", f"seed={s}"] + x) for a, s, x in runs]
     dirs = [tmp_path / f"pop_{a}_{s}" for a, s, _ in runs]

@@ -41,7 +41,7 @@ from ldpd.students.distill import kl_weight
 from ldpd.students.networks import (StackedActors, make_actor, make_critic, masks_actions,
                                     policy_mask)
 from ldpd.teacher.teacher import make_safety_checker
-from ldpd.teacher.transform import make_teacher
+from ldpd.teacher.transform import TeacherExecutor, make_teacher
 from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ACTION_MASK, ALIVE, DONE, EPISODE, LOGITS,
                         OBSERVATION, STATE, TEACHER_ACTION, TEACHER_VALID)
 
@@ -605,19 +605,27 @@ class PopulationPolicy(TensorDictModuleBase):
         self.size = int(size)
         self.in_keys = list(self.policies[0].in_keys)
         self.out_keys = list(self.policies[0].out_keys)
-        self.masked = [masks_actions(p) for p in self.policies]  # algo.action_masking per run
-        # Plain actors of one architecture (no shield, no teacher acting): one stacked forward
-        # and one distribution for all runs, and only the draws per run, in its own stream.
-        # CPU only: there baddbmm's slices are nn.Linear's products bit for bit; on a GPU the
-        # batched kernel may sum in another order, and a population promises exact runs.
-        nets = [p.module[0].module if type(p) is ProbabilisticActor else None
-                for p in self.policies]
+        # Plain actors of one architecture, or teacher executors that act as their actor this
+        # step (no shield, the teacher not acting: LDPD with teaching.execute=student, or after
+        # its teaching phase): one stacked forward and one distribution for all runs, and only
+        # the draws per run, in its own stream. CPU only: there baddbmm's slices are
+        # nn.Linear's products bit for bit; on a GPU the batched kernel may sum in another
+        # order, and a population promises exact runs.
+        actors = [p if type(p) is ProbabilisticActor else
+                  p.actor if (isinstance(p, TeacherExecutor) and p.checker is None
+                              and type(p.actor) is ProbabilisticActor) else None
+                  for p in self.policies]
+        self.masked = [masks_actions(a if a is not None else p)  # algo.action_masking per run
+                       for a, p in zip(actors, self.policies)]
+        self.executors = [p for p in self.policies if isinstance(p, TeacherExecutor)]
+        nets = [a.module[0].module if a is not None else None for a in actors]
         on_cpu = all(t.device.type == "cpu" for t in trainers)
         self.stacked = StackedActors(nets) if on_cpu and StackedActors.compatible(nets) else None
 
     def forward(self, td):
         sampling = interaction_type() == InteractionType.RANDOM
-        if sampling and self.stacked is not None:
+        if (sampling and self.stacked is not None
+                and all(e.acts_as_actor() for e in self.executors)):
             return self._stacked_forward(td)
         n = self.size
         # only what a policy reads is sliced (the step's tensordict holds much more)

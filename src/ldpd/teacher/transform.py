@@ -114,19 +114,22 @@ class TeacherTransform(Transform):
         had, so a partial reset of a batch asks the teacher about the reset envs alone."""
         batch = td.batch_size
         last = self._last
-        out = ({k: v.clone() for k, v in last.items()}
-               if last is not None and last["valid"].shape[:-1] == batch else self._neutral(batch))
         A = self.n_agents
+        keep = only is not None and last is not None and last["valid"].shape[:-1] == batch
+        # a partial reset keeps the other envs' advice; otherwise every env starts from none
+        out = {k: v.clone() for k, v in last.items()} if keep else self._neutral(batch)
         flat = {k: v.view(-1, A, *v.shape[len(batch) + 1:]) for k, v in out.items()}
         n = flat["valid"].shape[0]
-        if len(self._reasoning) != n:
-            self._reasoning = [None] * n
         envs = list(range(n)) if only is None else list(only)
-        neutral = self._neutral(())
-        for i in envs:
-            self._reasoning[i] = None
-            for k in flat:
-                flat[k][i] = neutral[k]
+        if only is None or len(self._reasoning) != n:
+            self._reasoning = [None] * n
+        else:
+            for i in envs:
+                self._reasoning[i] = None
+        if keep and envs:
+            idx = torch.as_tensor(envs, dtype=torch.int64)
+            for k, v in self._neutral(()).items():
+                flat[k][idx] = v
         pending = []
         for g, teacher in enumerate(self.teachers):
             ask = [i for i in envs if self._active[g] and self._group(i) == g]
@@ -314,6 +317,12 @@ class TeacherExecutor(TensorDictModuleBase):
         self.checker = shield
         self.in_keys = list(actor.in_keys)
         self.out_keys = list(actor.out_keys)
+
+    def acts_as_actor(self) -> bool:
+        """Whether this step's actions are the actor's own draws, untouched: no shield, and the
+        teacher not acting now (a population then samples this run in its stacked forward)."""
+        return self.checker is None and not (self.execute == "teacher" and self.advice is not None
+                                             and self.advice.active)
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
         td = self.actor(td)

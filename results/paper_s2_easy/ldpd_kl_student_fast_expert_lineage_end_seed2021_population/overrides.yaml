@@ -1,0 +1,10 @@
+- experiment=paper
+- algo=ldpd
+- scenario=2
+- density=easy
+- seed=2021
+- teaching.extra_steps=kl
+- teaching.execute=student
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- train.progress=log

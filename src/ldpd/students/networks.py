@@ -107,7 +107,7 @@ class StackedActors:
                        for i in range(len(nets[0].net))]
         self._key = None
         self._stacked: list = []
-        # listed once: walking 12 actors' modules for their parameters cost ~1.5 ms a step
+        # listed once: walking 12 actors' modules for their parameters cost ~0.4 ms a step
         self._params = [p for layer in self.layers for m in layer for p in m.parameters()]
 
     @staticmethod

@@ -1,0 +1,6 @@
+- experiment=paper
+- algo=maacktr
+- scenario=2
+- density=easy
+- seed=0
+- train.progress=log

@@ -1,0 +1,6 @@
+- experiment=paper
+- algo=mappo
+- scenario=2
+- density=easy
+- seed=0
+- train.progress=log

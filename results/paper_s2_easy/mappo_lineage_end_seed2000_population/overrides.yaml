@@ -1,0 +1,6 @@
+- experiment=paper
+- algo=mappo
+- scenario=2
+- density=easy
+- seed=2000
+- train.progress=log

@@ -20,7 +20,10 @@ def row(run: Path) -> dict:
     taught = [r for r in metrics if r.get("teacher/decisions") not in (None, "")]
     last = taught[-1] if taught else {}
     # a run directory has .hydra/config.yaml; its copy under results/ (collect.sh) config.yaml
-    cfg_file = next(p for p in (run / ".hydra" / "config.yaml", run / "config.yaml") if p.exists())
+    cfg_file = next((p for p in (run / ".hydra" / "config.yaml", run / "config.yaml")
+                     if p.exists()), None)
+    if cfg_file is None:
+        sys.exit(f"{run}: no .hydra/config.yaml or config.yaml (not a run directory)")
     episodes = int(OmegaConf.load(cfg_file).teaching.episodes)
 
     def f(k: str) -> float:
@@ -34,7 +37,12 @@ def row(run: Path) -> dict:
 
 
 def main(root: str = "outputs/query_settings") -> None:
-    runs = sorted(p for p in Path(root).iterdir() if (p / "eval.json").exists())
+    if not Path(root).is_dir():
+        sys.exit(f"{root}: not a directory (give the sweep of experiments/query_settings.sh)")
+    runs = sorted(p for p in Path(root).iterdir()
+                  if (p / "eval.json").exists() and (p / "metrics.csv").exists())
+    if not runs:
+        sys.exit(f"{root}: no finished run (a directory with eval.json and metrics.csv)")
     print("| run | requests / taught episode | CAV decisions answered by the expert without a request | "
           "teacher s / taught episode | training wall (s) | final reward | success | collision | m/s |")
     print("|---|---|---|---|---|---|---|---|---|")

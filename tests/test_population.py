@@ -138,6 +138,70 @@ def test_plain_actors_of_a_population_act_in_one_stacked_forward():
     assert not StackedActors.compatible([nets[0], ActorNet((5, 7), 5, [32])])
 
 
+def test_ldpd_runs_take_the_stacked_forward_only_while_no_teacher_acts():
+    """LDPD runs' policies (teacher executors, no shield) sample in the stacked forward while
+    their teacher does not act, with the per-run loop's outputs bit for bit; once one run's
+    teacher acts, every run takes the loop and that run gets the teacher's actions."""
+    import torch
+    from tensordict import TensorDict
+    from tensordict.nn import InteractionType, set_interaction_type
+
+    from ldpd.students.networks import make_actor
+    from ldpd.teacher.transform import TeacherExecutor
+    from ldpd.trainer import PopulationPolicy, RNGStreams
+    from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ACTION_MASK, ALIVE, LOGITS, OBSERVATION,
+                            TEACHER_ACTION, TEACHER_VALID)
+
+    class Advice:  # what an executor reads of its run's teaching: is it being taught now
+        active = False
+
+    class Run:
+        def __init__(self, seed, execute):
+            torch.manual_seed(seed)
+            self.advice = Advice()
+            self.policy = TeacherExecutor(make_actor((5, 7), 5, [32, 32]), None, self.advice,
+                                          execute=execute)
+            self.rng, self.device = RNGStreams(), torch.device("cpu")
+
+        def _policy(self):
+            return self.policy
+
+        def streams(self):
+            return self.rng.active()
+
+    runs = [Run(0, "teacher"), Run(1, "student")]
+    policy = PopulationPolicy(runs, 2)
+    stacked = policy.stacked
+    assert stacked is not None
+    td = TensorDict({OBSERVATION: torch.randn(4, 4, 5, 7),
+                     ACTION_MASK: torch.ones(4, 4, 5, dtype=torch.bool),
+                     ALIVE: torch.ones(4, 4, dtype=torch.bool),
+                     TEACHER_ACTION: torch.full((4, 4), 4),
+                     TEACHER_VALID: torch.ones(4, 4, dtype=torch.bool)}, [4])
+    states = [r.rng.state for r in runs]
+    calls = []
+    stacked_forward = policy._stacked_forward
+    policy._stacked_forward = lambda t: calls.append(1) or stacked_forward(t)
+
+    def act(stacked):
+        for r, state in zip(runs, states):
+            r.rng.state = state
+        policy.stacked = stacked
+        with set_interaction_type(InteractionType.RANDOM):
+            out = policy(td.clone())
+        return [out.get(k) for k in (LOGITS, ACTION, ACTION_LOG_PROB)]
+
+    runs[1].advice.active = True  # run 1 is taught, but its students act: still stacked
+    fast = act(stacked)
+    assert calls == [1]
+    slow = act(None)
+    assert all(torch.equal(a, b) for a, b in zip(fast, slow))
+    runs[0].advice.active = True  # run 0's teacher acts now: the per-run loop for all
+    taught = act(stacked)
+    assert calls == [1]
+    assert (taught[1][:2] == 4).all() and torch.equal(taught[1][2:], slow[1][2:])
+
+
 def test_runs_that_cannot_share_an_env_are_refused():
     with pytest.raises(ExperimentConfigError, match="density"):
         train_population([compose_config(BASE + ["density=easy"]),

@@ -38,15 +38,19 @@ def test_neutral_advice_after_teaching_keeps_the_other_envs_on_a_partial_reset()
     td = env.reset()
     before = td["agents", "teacher_action"].clone()
     assert td["agents", "teacher_valid"].any(dim=-1).all()
+    text = t.reasoning(1)
+    assert text and t.reasoning(0)  # the teacher's reasoning, recorded with each frame
     t.active = False
     td.set("_reset", torch.tensor([[True], [False]]))  # as a collector resets: the step's data
     td = env.reset(td)
     assert not td["agents", "teacher_valid"][0].any()
     assert (td["agents", "teacher_action"][0] == -1).all()
     assert torch.equal(td["agents", "teacher_action"][1], before[1])  # env 1 kept its advice
+    assert t.reasoning(0) is None and t.reasoning(1) == text  # and its reasoning
     td = env.step(env.rand_action(td))
     assert not td["next", "agents", "teacher_valid"].any()
     assert (td["next", "agents", "teacher_probs"] == 0).all()
+    assert t.reasoning(0) is None and t.reasoning(1) is None
 
 
 def test_executor_acts_as_its_actor_unless_the_teacher_acts_or_a_shield_corrects():

@@ -79,17 +79,31 @@ def test_a_population_of_every_algorithm_equals_the_runs_alone(tmp_path, populat
         assert _rows(ldpd0)[1]["train_reward"] != _rows(ldpd2021)[1]["train_reward"]
 
 
+def _act(policy, runs, states, td, stacked):
+    """One sampled step of a PopulationPolicy from the runs' saved streams, through the
+    stacked forward (``stacked``) or the per-run loop (None): logits, actions, log-probs."""
+    from tensordict.nn import InteractionType, set_interaction_type
+
+    from ldpd.vocab import ACTION, ACTION_LOG_PROB, LOGITS
+
+    for r, state in zip(runs, states):
+        r.rng.state = state
+    policy.stacked = stacked
+    with set_interaction_type(InteractionType.RANDOM):
+        out = policy(td.clone())
+    return [out.get(k) for k in (LOGITS, ACTION, ACTION_LOG_PROB)]
+
+
 def test_plain_actors_of_a_population_act_in_one_stacked_forward():
     """PopulationPolicy takes the stacked path for plain actors, and it gives what the per-run
     loop gives (logits, actions, log-probs) from the same random streams, bit for bit; the
     stacked weights follow an optimiser step made in place."""
     import torch
     from tensordict import TensorDict
-    from tensordict.nn import InteractionType, set_interaction_type
 
     from ldpd.students.networks import ActorNet, StackedActors, make_actor
     from ldpd.trainer import PopulationPolicy, RNGStreams
-    from ldpd.vocab import ACTION, ACTION_LOG_PROB, ACTION_MASK, LOGITS, OBSERVATION
+    from ldpd.vocab import ACTION_MASK, OBSERVATION
 
     class Run:  # what PopulationPolicy reads of a trainer
         def __init__(self, seed, masked=True):
@@ -112,16 +126,8 @@ def test_plain_actors_of_a_population_act_in_one_stacked_forward():
     mask[..., 1] = True  # IDLE is always allowed
     td = TensorDict({OBSERVATION: torch.randn(6, 4, 5, 7), ACTION_MASK: mask}, [6])
 
-    def act(stacked):
-        for r, state in zip(runs, states):
-            r.rng.state = state
-        policy.stacked = stacked
-        with set_interaction_type(InteractionType.RANDOM):
-            out = policy(td.clone())
-        return [out.get(k) for k in (LOGITS, ACTION, ACTION_LOG_PROB)]
-
     states = [r.rng.state for r in runs]
-    fast, slow = act(policy.stacked), act(None)
+    fast, slow = (_act(policy, runs, states, td, s) for s in (policy.stacked, None))
     assert all(torch.equal(a, b) for a, b in zip(fast, slow))
     allowed = mask.gather(-1, fast[1].unsqueeze(-1)).squeeze(-1)
     assert allowed[:4].all()  # the masked runs draw only allowed actions
@@ -144,13 +150,11 @@ def test_ldpd_runs_take_the_stacked_forward_only_while_no_teacher_acts():
     teacher acts, every run takes the loop and that run gets the teacher's actions."""
     import torch
     from tensordict import TensorDict
-    from tensordict.nn import InteractionType, set_interaction_type
 
     from ldpd.students.networks import make_actor
     from ldpd.teacher.transform import TeacherExecutor
     from ldpd.trainer import PopulationPolicy, RNGStreams
-    from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ACTION_MASK, ALIVE, LOGITS, OBSERVATION,
-                            TEACHER_ACTION, TEACHER_VALID)
+    from ldpd.vocab import ACTION_MASK, ALIVE, OBSERVATION, TEACHER_ACTION, TEACHER_VALID
 
     class Advice:  # what an executor reads of its run's teaching: is it being taught now
         active = False
@@ -183,21 +187,13 @@ def test_ldpd_runs_take_the_stacked_forward_only_while_no_teacher_acts():
     stacked_forward = policy._stacked_forward
     policy._stacked_forward = lambda t: calls.append(1) or stacked_forward(t)
 
-    def act(stacked):
-        for r, state in zip(runs, states):
-            r.rng.state = state
-        policy.stacked = stacked
-        with set_interaction_type(InteractionType.RANDOM):
-            out = policy(td.clone())
-        return [out.get(k) for k in (LOGITS, ACTION, ACTION_LOG_PROB)]
-
     runs[1].advice.active = True  # run 1 is taught, but its students act: still stacked
-    fast = act(stacked)
+    fast = _act(policy, runs, states, td, stacked)
     assert calls == [1]
-    slow = act(None)
+    slow = _act(policy, runs, states, td, None)
     assert all(torch.equal(a, b) for a, b in zip(fast, slow))
     runs[0].advice.active = True  # run 0's teacher acts now: the per-run loop for all
-    taught = act(stacked)
+    taught = _act(policy, runs, states, td, stacked)
     assert calls == [1]
     assert (taught[1][:2] == 4).all() and torch.equal(taught[1][2:], slow[1][2:])
 

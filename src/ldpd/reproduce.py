@@ -4,6 +4,7 @@
                              [scenarios=1,2] [densities=easy,medium,hard] [seeds=0,2000,2021]
                              [methods=maa2c,mappo,maacktr,ldpd] [num_envs=8] [parallel=1]
                              [llm_models=openai/gpt-4o-mini,...] [dry_run=false]
+                             [ldpd_overrides="teaching.execute=student ..."]
 
 What each table needs (``plan``):
 
@@ -16,6 +17,13 @@ What each table needs (``plan``):
   GPT-3.5 / GPT-4o rows), and the LDPD students of the training runs;
 * Tables IV-V: ``ldpd.evaluate checkpoint=...`` of each LDPD run trained on hard (applied to easy
   and medium) and on medium (applied to easy).
+
+``ldpd_overrides`` (Hydra overrides, space separated) trains the LDPD runs with these settings
+instead of the defaults, in a sweep of their own (``OUT/train_ldpd``); its ``teacher.*`` keys
+also make a Table III row of that teacher (``driver=expert`` with them). The LDPD rows of
+``results/`` were made with
+``ldpd_overrides="teaching.execute=student teaching.extra_steps=kl teacher.expert.cruise_speed=30
+teacher.expert.time_gap=0.6"``.
 
 A step whose output exists is skipped; a training run cut short resumes (the launcher sees its
 checkpoint). Each step is one subprocess; its command is printed first and logged to
@@ -45,7 +53,7 @@ TABLES = (1, 2, 3, 4, 5)
 DEFAULTS = {"tables": "1,2,3,4,5", "budget": "paper", "out": "results/reproduce",
             "scenarios": "1,2", "densities": ",".join(DENSITIES), "seeds": "0,2000,2021",
             "methods": ",".join(METHODS), "num_envs": "8", "llm_models": "", "parallel": "1",
-            "dry_run": "false"}
+            "dry_run": "false", "ldpd_overrides": ""}
 CROSS = (("hard", "easy"), ("hard", "medium"), ("medium", "easy"))
 
 
@@ -81,11 +89,34 @@ def parse(argv: list[str]) -> dict:
         if bad:
             raise ReproduceError(f"{name}={','.join(map(str, bad))}: allowed values are "
                                  f"{', '.join(map(str, allowed))}")
+    ldpd = _ldpd_overrides(opts["ldpd_overrides"], opts["budget"])
     return {"tables": tables, "budget": opts["budget"], "out": Path(opts["out"]),
             "scenarios": scenarios, "densities": lists["densities"], "seeds": seeds,
             "methods": lists["methods"], "num_envs": num_envs, "parallel": parallel,
-            "llm_models": lists["llm_models"],
+            "llm_models": lists["llm_models"], "ldpd_overrides": ldpd,
             "dry_run": opts["dry_run"].lower() in ("1", "true", "yes")}
+
+
+def _ldpd_overrides(text: str, budget: str) -> list[str]:
+    """The LDPD runs' own overrides, checked now (composed as ``ldpd.run`` would) rather than
+    an hour into the sweep."""
+    try:
+        overrides = shlex.split(text)
+    except ValueError as e:
+        raise ReproduceError(f"ldpd_overrides={text!r}: {e}") from None
+    for o in overrides:
+        key, sep, _ = o.partition("=")
+        if not sep or not key or key.lstrip("+~").startswith("hydra"):
+            raise ReproduceError(f"ldpd_overrides: {o!r} is not a KEY=VALUE override of the "
+                                 "run's config (hydra.* keys are the sweep's)")
+    if overrides:
+        from ldpd.config import compose_config
+        try:
+            compose_config([*BUDGETS[budget], "algo=ldpd", *overrides])
+        except Exception as e:  # Hydra's and ldpd's config errors: all name the key
+            why = f"{e}" + (f": {e.__cause__}" if e.__cause__ else "")  # Hydra's detail
+            raise ReproduceError(f"ldpd_overrides={text!r}: {why}") from None
+    return overrides
 
 
 def _py(module: str, *args: str) -> list[str]:
@@ -108,17 +139,26 @@ def plan(o: dict) -> list[tuple[str, list[str], Path]]:
     if tables:  # every table needs the training runs; one sweep, one population per cell
         scen = sorted({s for s, _ in cells})
         dens = [d for d in DENSITIES if d in {d for _, d in cells}]
-        sweep = out / "train"
-        steps.append((f"train {len(scen) * len(dens)} cells", _py(
-            "ldpd.run", "-m", *budget, f"scenario={','.join(map(str, scen))}",
-            f"density={','.join(dens)}", f"algo={','.join(methods)}",
-            f"seed={','.join(map(str, o['seeds']))}", f"env.num_envs={o['num_envs']}",
-            "train.progress=log", "hydra/launcher=population",
-            f"hydra.launcher.processes={o['parallel']}", f"hydra.sweep.dir={sweep}"),
-            sweep / ".done"))
+        own = o["ldpd_overrides"]
+        # LDPD with its own settings cannot share a Hydra sweep (a cartesian product)
+        sweeps = [(train_dirs(o)[0], [m for m in methods if not (own and m == "ldpd")], [])]
+        if own and "ldpd" in methods:
+            sweeps.append((train_dirs(o)[1], ["ldpd"], own))
+        for sweep, algos, extra in sweeps:
+            if not algos:
+                continue
+            steps.append((f"train {len(scen) * len(dens)} cells: {','.join(algos)}", _py(
+                "ldpd.run", "-m", *budget, f"scenario={','.join(map(str, scen))}",
+                f"density={','.join(dens)}", f"algo={','.join(algos)}",
+                f"seed={','.join(map(str, o['seeds']))}", f"env.num_envs={o['num_envs']}",
+                *extra, "train.progress=log", "hydra/launcher=population",
+                f"hydra.launcher.processes={o['parallel']}", f"hydra.sweep.dir={sweep}"),
+                sweep / ".done"))
     if tables & {1, 3}:
         for s, d in [(s, d) for s in o["scenarios"] for d in o["densities"]]:
             drivers = [("expert", []), ("dilu", [])] if 1 in tables else [("expert", [])]
+            taught = [x for x in o["ldpd_overrides"] if x.startswith("teacher.")]
+            drivers += [("expert_taught", taught)] if taught else []  # Table III's teacher
             drivers += [(f"llm_{m.replace('/', '_')}", [f"teacher.model={m}"])
                         for m in o["llm_models"]] if 1 in tables else []
             for name, extra in drivers:
@@ -130,19 +170,27 @@ def plan(o: dict) -> list[tuple[str, list[str], Path]]:
     return steps
 
 
+def train_dirs(o: dict) -> tuple[Path, Path]:
+    """The sweep of the default runs, and that of LDPD with ``ldpd_overrides``."""
+    return o["out"] / "train", o["out"] / "train_ldpd"
+
+
 def cross_steps(o: dict) -> list[tuple[str, list[str], Path]]:
     """Tables IV-V: made after training (they need its checkpoints)."""
     if not set(o["tables"]) & {4, 5}:
         return []
     steps = []
     ev_seeds = EVAL_SEEDS.get(o["budget"], [])
-    sweep = o["out"] / "train"
     for s in o["scenarios"]:
         for trained, applied in CROSS:
-            for run in sorted(sweep.glob(f"*_ldpd_s{s}_{trained}_seed*")):
+            runs = [(sweep, r) for sweep in train_dirs(o)
+                    for r in sorted(sweep.glob(f"*_ldpd_s{s}_{trained}_seed*"))]
+            for sweep, run in runs:
                 if not (run / "checkpoints" / "last.pt").exists():
                     continue
-                dst = o["out"] / "cross" / f"s{s}_{trained}_to_{applied}" / run.name
+                # the two sweeps number their jobs alike: keep their tests apart
+                name = run.name if sweep == train_dirs(o)[0] else f"{sweep.name}_{run.name}"
+                dst = o["out"] / "cross" / f"s{s}_{trained}_to_{applied}" / name
                 steps.append((f"cross {run.name} on {applied}", _py(
                     "ldpd.evaluate", f"checkpoint={run}", f"density={applied}", *ev_seeds,
                     "record.enabled=false", f"hydra.run.dir={dst}"), dst / "eval.json"))

@@ -1,0 +1,6 @@
+- experiment=paper
+- algo=maacktr
+- scenario=1
+- density=medium
+- seed=0
+- train.progress=log

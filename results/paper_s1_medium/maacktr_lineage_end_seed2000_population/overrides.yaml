@@ -1,0 +1,6 @@
+- experiment=paper
+- algo=maacktr
+- scenario=1
+- density=medium
+- seed=2000
+- train.progress=log

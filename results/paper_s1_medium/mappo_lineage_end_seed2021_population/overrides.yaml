@@ -1,0 +1,6 @@
+- experiment=paper
+- algo=mappo
+- scenario=1
+- density=medium
+- seed=2021
+- train.progress=log

@@ -1,6 +1,0 @@
-- experiment=paper
-- algo=maa2c
-- scenario=1
-- density=medium
-- seed=2000
-- train.progress=log

@@ -1,6 +1,0 @@
-- experiment=paper
-- algo=mappo
-- scenario=1
-- density=medium
-- seed=2021
-- train.progress=log

@@ -1,0 +1,6 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- seed=2000
+- train.progress=log

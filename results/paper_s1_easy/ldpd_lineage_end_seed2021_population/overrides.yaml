@@ -1,0 +1,6 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- seed=2021
+- train.progress=log

@@ -316,3 +316,27 @@ def test_a_config_from_before_a_key_is_labelled_by_what_it_ran_with():
     old = {"algo": {"name": "maa2c"}, "env": {"num_envs": 8}}  # before all three keys
     assert method_name(old) == ("maa2c[env.speed_limit=20.0,env.remove_exited=True,"
                                 "eval.deterministic=True]")
+
+
+def test_an_algorithms_own_hyperparameter_makes_a_row_of_its_own(tmp_path):
+    # MAPPO with one epoch a batch is not a seed of the default MAPPO (4 epochs): before, the
+    # first in path order was kept and the other counted as its repeat
+    for s, r in ((0, -40.0), (2000, -37.0), (2021, 14.0)):
+        _run(tmp_path / "runs", f"mappo_{s}", "mappo", s, r, 0.1, density="medium",
+             algo={"name": "mappo", "epochs": 4, "lr": 5e-4})
+        _run(tmp_path / "runs", f"mappo_epochs1_{s}", "mappo", s, r + 60, 0.8, density="medium",
+             algo={"name": "mappo", "epochs": 1, "lr": 5e-4})
+    # a nested key (K-FAC's learning rate) names its full path
+    _run(tmp_path / "runs", "maacktr_0", "maacktr", 0, 5.0, 0.5,
+         algo={"name": "maacktr", "kfac": {"lr": 0.1}})
+    from ldpd.report import method_name
+
+    today = {"env": {"num_envs": 8, "speed_limit": 30.0, "remove_exited": False},
+             "train": {"update_schedule": "batch"}, "eval": {"deterministic": False}}
+    assert method_name({**today, "algo": {"name": "mappo", "epochs": 4}}) == "mappo"
+    assert method_name({**today, "algo": {"name": "maacktr", "kfac": {"lr": 0.1}}}) == \
+        "maacktr[algo.kfac.lr=0.1]"
+    text = report([tmp_path / "runs"], tmp_path / "report").read_text()
+    assert "| medium | mappo | -21.00 ± " in text  # the default's seeds only: (-40-37+14)/3
+    assert "| medium | mappo[algo.epochs=1] | 39.00 ± " in text
+    assert "0 repeats of a run" in text  # none of the six is counted as a repeat

@@ -21,7 +21,8 @@ named by its ``eval.deterministic``, without a curve. Writes to ``--out``:
   episodes of the same cell's runs in today's protocol, window by window (``ablations``).
 
 A method is the algorithm's name (``ldpd`` is the paper's "Ours") plus the settings that make it
-a variant (``VARIANT_KEYS``, e.g. ``ldpd[teaching.execute=student]``). A cell without runs says
+a variant (``VARIANT_KEYS``, e.g. ``ldpd[teaching.execute=student]``, and any ``algo.*`` key
+off its algorithm's schema default, e.g. ``mappo[algo.epochs=1]``). A cell without runs says
 ``missing``, never 0.
 """
 
@@ -140,10 +141,39 @@ def variant_suffix(cfg: dict, name: str) -> str:
             continue  # with one env both schedules are one update per episode
         if v is not None and v != default:
             extra.append(f"{key}={v}")
+    if not driver:  # the algorithm's own hyperparameters (algo.epochs, algo.lr, algo.kfac.lr...)
+        extra += [f"{k}={v}" for k, v in _algo_changes(cfg, name) if k not in VARIANT_KEYS]
     # any other change to the env itself (e.g. env.overrides.duration=10) is another experiment
     overrides = get(cfg, "env.overrides") or {}
     extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides) if k not in RUN_ENV_KEYS]
     return f"[{','.join(extra)}]" if extra else ""
+
+
+def _algo_defaults(name: str) -> dict:
+    """``{"algo.KEY": default}`` of an algorithm's schema, nested nodes flattened."""
+    from dataclasses import asdict
+
+    from ldpd.students.config import ALGORITHMS
+
+    def flat(d: dict, prefix: str) -> dict:
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
+    return flat(asdict(ALGORITHMS[name][0]()), "algo.") if name in ALGORITHMS else {}
+
+
+def _algo_changes(cfg: dict, name: str) -> list[tuple[str, object]]:
+    """The keys of ``algo`` where a run's config differs from its algorithm's schema default
+    (keys the run's config lacks, from before the key existed, are the default). Without this
+    a MAPPO run with ``algo.epochs=1`` would be counted as a seed of the default MAPPO."""
+    out = []
+    for key, default in _algo_defaults(name).items():
+        v = get(cfg, key)
+        if key != "algo.name" and v is not None and v != default:
+            out.append((key, v))
+    return out
 
 
 def method_name(cfg: dict) -> str:

@@ -4,7 +4,21 @@ import sys
 
 import pytest
 
+import ldpd  # (first: it turns numpy's AVX-512 math off before numpy loads)
+from ldpd.native import libm_math
+
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+
+
+def pytest_configure(config):
+    # the bit-for-bit tests (C frame = array code = highway-env) need the C library's math;
+    # say so once instead of failing them on a last-bit difference
+    if not libm_math():
+        raise pytest.UsageError(
+            "numpy's AVX-512 math is on (numpy was imported before ldpd, or "
+            f"NPY_DISABLE_CPU_FEATURES={os.environ.get('NPY_DISABLE_CPU_FEATURES')!r} does not "
+            f"list {ldpd.NUMPY_AVX512!r}): its exp/log/power round otherwise than the C "
+            "library's, and the exactness tests would fail on the last bit")
 
 
 @pytest.fixture

@@ -148,3 +148,19 @@ def test_arrays_held_elsewhere_keep_their_values():
     ident = id(cframe._cache(st).buf[0])
     P._frame(st, st.dt)
     assert id(cframe._cache(st).buf[0]) == ident
+
+
+def test_numpy_math_is_the_c_librarys():
+    """On an AVX-512 CPU numpy's exp, power, arctan2... (SVML) differ from the C library's in the
+    last bit for ~5% of inputs; ldpd turns that dispatch off, so the array code rounds as the C
+    frame and highway-env's scalar code do."""
+    import math
+
+    from ldpd.native import libm_math
+
+    x = np.random.default_rng(0).uniform(0.01, 3.0, 20_000)
+    assert libm_math()
+    for f, g in ((lambda a: np.power(a, 4.0), lambda v: math.pow(v, 4.0)), (np.exp, math.exp),
+                 (np.log, math.log), (lambda a: np.arctan2(a, 1.3), lambda v: math.atan2(v, 1.3)),
+                 (lambda a: np.arcsin(a / 3), lambda v: math.asin(v / 3))):
+        assert np.array_equal(f(x), np.array([g(v) for v in x]))

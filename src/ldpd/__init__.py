@@ -10,6 +10,15 @@ import os as _os
 # process at exit. Set it before anything could import litellm.
 _os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 
+#: numpy's AVX-512 loops for exp, log, power, arctan2, arcsin, tan (Intel's SVML) round in the
+#: last bit otherwise than the C library, which highway-env's scalar code and ldpd's C frame
+#: use; the batched simulator is bit for bit the highway backend only with the C library's.
+#: So they are off by default (a user's own NPY_DISABLE_CPU_FEATURES wins). numpy reads this
+#: when it is first imported: ``ldpd.native.libm_math()`` says whether it took effect.
+NUMPY_AVX512 = "X86_V4 AVX512_ICL AVX512_SPR"  # numpy 2.x's names for its AVX-512 dispatch
+if __import__("platform").machine().lower() in ("x86_64", "amd64"):
+    _os.environ.setdefault("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512)
+
 __version__ = "0.1.0"
 
 ENV_ID = "ldpd/merge-v0"

@@ -25,6 +25,18 @@ FLAGS = ("-O2", "-ffp-contract=off", "-fno-fast-math", "-fPIC", "-shared")
 KERNELS = ("auto", "c", "numpy")
 
 
+def libm_math() -> bool:
+    """Whether numpy's transcendental loops are the C library's (no AVX-512 dispatch active), as
+    the exactness of the batched backend and of the C frame needs (``ldpd.NUMPY_AVX512``: off
+    unless numpy was imported before ``ldpd`` or the user enabled it)."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    except ImportError:  # another numpy layout: nothing to tell
+        return True
+    return not any(__cpu_features__.get(f) for f in __cpu_dispatch__
+                   if f.startswith(("AVX512", "X86_V4")))
+
+
 def kernel() -> str:
     k = os.environ.get("LDPD_SIM_KERNEL", "auto")
     if k not in KERNELS:

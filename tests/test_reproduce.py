@@ -44,6 +44,8 @@ def test_ldpd_overrides_train_ldpd_in_a_sweep_of_its_own_and_add_its_teacher():
                        ("hydra.run.dir=x", "hydra.run.dir=x")):
         with pytest.raises(ReproduceError, match=words):
             parse([f"ldpd_overrides={bad}"])
+    with pytest.raises(ReproduceError, match="no LDPD run to apply them to"):
+        parse(["methods=maa2c", "tables=2", "ldpd_overrides=teaching.execute=student"])
 
 
 def test_smoke_reproduction_runs_skips_and_reports(tmp_path):

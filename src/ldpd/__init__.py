@@ -5,6 +5,7 @@ torchrl, litellm, wandb, mcap) is imported lazily by the modules that need it.
 """
 
 import os as _os
+import platform as _platform
 
 # litellm tries to download a price map at import unless told otherwise; offline that aborts the
 # process at exit. Set it before anything could import litellm.
@@ -16,7 +17,7 @@ _os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 #: So they are off by default (a user's own NPY_DISABLE_CPU_FEATURES wins). numpy reads this
 #: when it is first imported: ``ldpd.native.libm_math()`` says whether it took effect.
 NUMPY_AVX512 = "X86_V4 AVX512_ICL AVX512_SPR"  # numpy 2.x's names for its AVX-512 dispatch
-if __import__("platform").machine().lower() in ("x86_64", "amd64"):
+if _platform.machine().lower() in ("x86_64", "amd64"):
     _os.environ.setdefault("NPY_DISABLE_CPU_FEATURES", NUMPY_AVX512)
 
 __version__ = "0.1.0"

@@ -31,6 +31,7 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import functools
 import json
 import math
 import re
@@ -149,6 +150,7 @@ def variant_suffix(cfg: dict, name: str) -> str:
     return f"[{','.join(extra)}]" if extra else ""
 
 
+@functools.lru_cache(maxsize=None)  # one schema per algorithm, read for every run
 def _algo_defaults(name: str) -> dict:
     """``{"algo.KEY": default}`` of an algorithm's schema, nested nodes flattened."""
     from dataclasses import asdict

@@ -90,6 +90,9 @@ def parse(argv: list[str]) -> dict:
             raise ReproduceError(f"{name}={','.join(map(str, bad))}: allowed values are "
                                  f"{', '.join(map(str, allowed))}")
     ldpd = _ldpd_overrides(opts["ldpd_overrides"], opts["budget"])
+    if ldpd and "ldpd" not in lists["methods"] and not {4, 5} & set(tables):
+        raise ReproduceError(f"ldpd_overrides={opts['ldpd_overrides']!r}: no LDPD run to apply "
+                             f"them to (methods={opts['methods']}, tables={opts['tables']})")
     return {"tables": tables, "budget": opts["budget"], "out": Path(opts["out"]),
             "scenarios": scenarios, "densities": lists["densities"], "seeds": seeds,
             "methods": lists["methods"], "num_envs": num_envs, "parallel": parallel,

@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
-# Where a cell's committed runs crash: each run's final checkpoint evaluated again with
-# recording on (the 30 final seeds; its eval.json must equal the committed one), the teacher
-# (the faster expert) too, then `ldpd.replay --crashes` over the 3 seeds of each method.
-# Writes results/paper_CELL/crashes.md (generated; what it shows is in results/README.md).
+# Where a cell's committed runs crash and where their reward goes: each run's final checkpoint
+# evaluated again with recording on (the 30 final seeds; its eval.json must equal the committed
+# one), the teacher (the faster expert) too, then `ldpd.replay --crashes` and `ldpd.replay
+# --reward-terms` over the 3 seeds of each method. Writes results/paper_CELL/crashes.md and
+# results/paper_CELL/reward_terms.md (generated; what they show is in results/README.md).
 # Usage: CELL=s1_hard RUNS="ldpd_kl_student_fast_expert_lineage_end maa2c_lineage_end" experiments/crash_sites.sh
 set -eu
 cd "$(dirname "$0")/.."
@@ -34,4 +35,19 @@ md=results/paper_$CELL/crashes.md
   done
   echo; echo "## the teacher (driver=expert, cruise_speed=30, time_gap=0.6)"; echo; echo '```'
   .venv/bin/python -m ldpd.replay "$teacher" --crashes; echo '```'; } > "$md"
+echo "wrote $md"
+md=results/paper_$CELL/reward_terms.md
+{ echo "# Where the $CELL final evaluations' reward goes (\`ldpd.replay --reward-terms\`)"; echo
+  echo "Made by \`CELL=$CELL RUNS=\"$RUNS\" experiments/crash_sites.sh\` (code $(git rev-parse --short HEAD)) from"
+  echo "the recordings of crashes.md: each episode's evaluation reward split into eq. 2's weighted terms"
+  echo "(mean per episode; \`ldpd.reward_terms\`), recomputed from the recorded vehicles and checked"
+  echo "against the recorded reward. Seeds $SEEDS pooled per method."
+  for r in $RUNS; do
+    echo; echo "## $r"; echo; echo '```'
+    .venv/bin/python -m ldpd.replay $(for s in $SEEDS; do echo outputs/crash/$CELL/${r}_seed$s; done) \
+      --reward-terms | tail -n +2
+    echo '```'
+  done
+  echo; echo "## the teacher (driver=expert, cruise_speed=30, time_gap=0.6)"; echo; echo '```'
+  .venv/bin/python -m ldpd.replay "$teacher" --reward-terms | tail -n +2; echo '```'; } > "$md"
 echo "wrote $md"

@@ -86,7 +86,7 @@ def test_replay_crashes_table_and_errors(tmp_path, capsys):
     assert code == 0 and out.splitlines()[0] == "6 episode(s), 4 with a collision, 6 collision(s)"
     assert "   1:0    1  merge" in out
     code, out, err = _cli([str(tmp_path / "run"), str(tmp_path / "run2")], capsys)
-    assert code == 2 and "only --crashes reads several" in err
+    assert code == 2 and "only --crashes and --reward-terms read several" in err
     for argv, what in ((["--crashes", "--phase", "bogus"], "has phases eval, final"),
                        (["--phase", "final"], "--phase goes with --crashes"),
                        (["--crashes", "--out", "x.png"], "takes no --out"),

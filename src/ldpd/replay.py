@@ -6,6 +6,7 @@
     python -m ldpd.replay PATH --episode K --frame 12 --out f.png  # one frame (index, or 2.4s)
     python -m ldpd.replay FILE.mcap.part --recover [--out X.mcap]
     python -m ldpd.replay RUN_DIR... --crashes [--phase final]   # where and how episodes crashed
+    python -m ldpd.replay RUN_DIR... --reward-terms              # eq. 2's terms per episode
 
 Errors print one line (``ldpd.replay: error: ...``) and exit with status 2.
 Set LDPD_DEBUG=1 to get the traceback instead.
@@ -40,9 +41,10 @@ class _Parser(argparse.ArgumentParser):
 def _parser() -> argparse.ArgumentParser:
     p = _Parser(prog="python -m ldpd.replay", description=__doc__.split("\n\n")[0],
                 formatter_class=argparse.RawDescriptionHelpFormatter,
-                epilog="\n".join(__doc__.split("\n")[2:8]))
+                epilog="\n".join(__doc__.split("\n")[2:9]))
     p.add_argument("path", nargs="+", help="run dir (with mcap/), an mcap dir, or one "
-                                           ".mcap/.mcap.part file (several only with --crashes)")
+                                           ".mcap/.mcap.part file (several only with --crashes or "
+                                           "--reward-terms)")
     p.add_argument("--episode", "-e", type=int, help="episode index")
     p.add_argument("--out", "-o", help="output: .mp4/.gif (video), .png (frame), "
                                        "or the recovered .mcap with --recover")
@@ -59,8 +61,11 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--crashes", action="store_true",
                    help="classify every recorded collision (merge, lane change, rear-end, "
                         "obstacle; who; where): see ldpd.crashes")
-    p.add_argument("--phase", help="with --crashes: only episodes of this phase (train, eval, "
-                                   "final)")
+    p.add_argument("--reward-terms", action="store_true",
+                   help="split each episode's reward into eq. 2's speed, headway, merge and "
+                        "collision terms, mean per episode: see ldpd.reward_terms")
+    p.add_argument("--phase", help="with --crashes or --reward-terms: only episodes of this "
+                                   "phase (train, eval, final)")
     p.add_argument("--json", action="store_true", help="print the listing/summary as JSON")
     return p
 
@@ -123,10 +128,12 @@ def _pick_episode(path, episode):
 
 
 def _run(a) -> int:
-    if len(a.path) > 1 and not a.crashes:
-        raise _Error(f"{len(a.path)} paths: only --crashes reads several (one run per seed)")
-    if a.recover and a.crashes:
-        raise _Error("--recover and --crashes: one at a time")
+    pooled = a.crashes or a.reward_terms
+    if len(a.path) > 1 and not pooled:
+        raise _Error(f"{len(a.path)} paths: only --crashes and --reward-terms read several "
+                     "(one run per seed)")
+    if sum((a.recover, a.crashes, a.reward_terms)) > 1:
+        raise _Error("--recover, --crashes and --reward-terms: one at a time")
     path = a.path[0]
     if a.recover:
         if a.episode is not None or a.frame is not None:
@@ -152,10 +159,12 @@ def _run(a) -> int:
                       + (" (input was cut)" if r["truncated"] else ""))
         return 0
 
-    if a.phase is not None and not a.crashes:
-        raise _Error("--phase goes with --crashes")
+    if a.phase is not None and not pooled:
+        raise _Error("--phase goes with --crashes or --reward-terms")
     if a.crashes:
         return _crashes(a)
+    if a.reward_terms:
+        return _reward_terms(a)
     if a.out is None:
         if a.frame is not None:
             raise _Error("--frame needs --out FILE.png")
@@ -198,13 +207,13 @@ def _run(a) -> int:
     return 0
 
 
-def _crashes(a) -> int:
-    from ldpd.crashes import crash_table, episode_crashes
-
+def _pooled(a, what: str):
+    """The finished episodes of every path of ``a`` (several runs, e.g. one per seed,
+    pooled), with ``--phase`` and ``--episode``: ``(name, info)``, the name ``k:e`` (the k-th
+    path's episode e) when there are several paths."""
     if a.out is not None or a.frame is not None:
-        raise _Error("--crashes prints a table: it takes no --out/--frame")
-    done = []
-    for k, path in enumerate(a.path):  # several runs (seeds) pooled: episode k:e of the k-th
+        raise _Error(f"{what} prints a table: it takes no --out/--frame")
+    for k, path in enumerate(a.path):
         infos = list_episodes(path)
         phases = sorted({str(i.meta.get("phase")) for i in infos})
         if a.phase is not None and a.phase not in phases:
@@ -217,13 +226,36 @@ def _crashes(a) -> int:
                 continue
             if info.outcome == "incomplete":
                 continue  # a cut episode's last frame is not its end
-            ep = load_episode(info.file, info.episode)
-            done.append((info.episode if len(a.path) == 1 else f"{k}:{info.episode}",
-                         episode_crashes(ep) if info.outcome == "collision" else []))
+            yield (info.episode if len(a.path) == 1 else f"{k}:{info.episode}"), info
+
+
+def _crashes(a) -> int:
+    from ldpd.crashes import crash_table, episode_crashes
+
+    done = [(name, episode_crashes(load_episode(info.file, info.episode))
+             if info.outcome == "collision" else [])
+            for name, info in _pooled(a, "--crashes")]
     if a.json:
         print(json.dumps([{"episode": e, "crashes": cs} for e, cs in done]))
     else:
         print(crash_table(done))
+    return 0
+
+
+def _reward_terms(a) -> int:
+    from ldpd.reward_terms import episode_terms, terms_table
+
+    done = []
+    for name, info in _pooled(a, "--reward-terms"):
+        try:
+            done.append((name, episode_terms(load_episode(info.file, info.episode))))
+        except (ValueError, KeyError) as e:
+            raise _Error(f"{info.file}: episode {info.episode}: {e}") from None
+    if a.json:
+        print(json.dumps([{"episode": e, **t} for e, t in done]))
+    else:
+        label = ", ".join(a.path) if len(a.path) <= 3 else f"{len(a.path)} runs"
+        print(terms_table([(label, [t for _, t in done])]))
     return 0
 
 

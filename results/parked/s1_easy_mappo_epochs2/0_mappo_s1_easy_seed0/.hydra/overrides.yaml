@@ -1,7 +1,0 @@
-- experiment=paper
-- algo=mappo
-- scenario=1
-- density=easy
-- seed=0
-- algo.epochs=2
-- train.progress=log

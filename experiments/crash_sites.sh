@@ -22,32 +22,33 @@ done; done
 teacher=outputs/crash/$CELL/expert_fast
 [ -f "$teacher/eval.json" ] || .venv/bin/python -m ldpd.evaluate driver=expert scenario=$scenario \
   density=$density teacher.expert.cruise_speed=30 teacher.expert.time_gap=0.6 hydra.run.dir=$teacher > /dev/null
+# one block per method (its seeds pooled), then the teacher's; FLAG: --crashes | --reward-terms
+# (whose first line, naming the paths, is left out)
+blocks() {
+  for r in $RUNS; do
+    echo; echo "## $r"; echo; echo '```'
+    .venv/bin/python -m ldpd.replay $(for s in $SEEDS; do echo outputs/crash/$CELL/${r}_seed$s; done) "$1" \
+      | if [ "$1" = --reward-terms ]; then tail -n +2; else cat; fi
+    echo '```'
+  done
+  echo; echo "## the teacher (driver=expert, cruise_speed=30, time_gap=0.6)"; echo; echo '```'
+  .venv/bin/python -m ldpd.replay "$teacher" "$1" | if [ "$1" = --reward-terms ]; then tail -n +2; else cat; fi
+  echo '```'
+}
+code=$(git rev-parse --short HEAD)
 md=results/paper_$CELL/crashes.md
 { echo "# Where the $CELL final evaluations crash (\`ldpd.replay --crashes\`)"; echo
-  echo "Made by \`CELL=$CELL RUNS=\"$RUNS\" experiments/crash_sites.sh\` (code $(git rev-parse --short HEAD)): each"
+  echo "Made by \`CELL=$CELL RUNS=\"$RUNS\" experiments/crash_sites.sh\` (code $code): each"
   echo "committed checkpoint evaluated again with recording on (the 30 final seeds, sampled actions; every"
   echo "eval.json equal to the committed one), the teacher (\`driver=expert\`, the faster settings) too, then"
   echo "classified from the MCAP files alone (\`ldpd.crashes\`, docs/record.md). Seeds $SEEDS pooled per method."
-  for r in $RUNS; do
-    echo; echo "## $r"; echo; echo '```'
-    .venv/bin/python -m ldpd.replay $(for s in $SEEDS; do echo outputs/crash/$CELL/${r}_seed$s; done) --crashes
-    echo '```'
-  done
-  echo; echo "## the teacher (driver=expert, cruise_speed=30, time_gap=0.6)"; echo; echo '```'
-  .venv/bin/python -m ldpd.replay "$teacher" --crashes; echo '```'; } > "$md"
+  blocks --crashes; } > "$md"
 echo "wrote $md"
 md=results/paper_$CELL/reward_terms.md
 { echo "# Where the $CELL final evaluations' reward goes (\`ldpd.replay --reward-terms\`)"; echo
-  echo "Made by \`CELL=$CELL RUNS=\"$RUNS\" experiments/crash_sites.sh\` (code $(git rev-parse --short HEAD)) from"
+  echo "Made by \`CELL=$CELL RUNS=\"$RUNS\" experiments/crash_sites.sh\` (code $code) from"
   echo "the recordings of crashes.md: each episode's evaluation reward split into eq. 2's weighted terms"
   echo "(mean per episode; \`ldpd.reward_terms\`), recomputed from the recorded vehicles and checked"
   echo "against the recorded reward. Seeds $SEEDS pooled per method."
-  for r in $RUNS; do
-    echo; echo "## $r"; echo; echo '```'
-    .venv/bin/python -m ldpd.replay $(for s in $SEEDS; do echo outputs/crash/$CELL/${r}_seed$s; done) \
-      --reward-terms | tail -n +2
-    echo '```'
-  done
-  echo; echo "## the teacher (driver=expert, cruise_speed=30, time_gap=0.6)"; echo; echo '```'
-  .venv/bin/python -m ldpd.replay "$teacher" --reward-terms | tail -n +2; echo '```'; } > "$md"
+  blocks --reward-terms; } > "$md"
 echo "wrote $md"

@@ -95,8 +95,8 @@ def frame_terms(frame: dict, road: dict, cfg: dict, vid=None) -> dict:
 
 def episode_terms(ep: dict) -> dict:
     """A loaded episode's (``ldpd.record.load_episode``) reward split: each of ``TERMS``,
-    ``HEADWAY_BEHIND`` and ``total`` summed over its steps, the ``recorded`` reward (its metrics), ``steps``,
-    ``success`` and ``avg_speed``."""
+    ``HEADWAY_BEHIND`` and ``total`` summed over its steps, the ``recorded`` reward (its
+    metrics), ``steps``, ``success`` and ``avg_speed``."""
     cfg, road = reward_settings(ep), ep.get("road") or {}
     if "merge_zone" not in road:
         raise ValueError(f"{ep.get('file')}: episode {ep.get('episode')} has no road "

@@ -1,0 +1,7 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- seed=2000
+- teaching.update_epochs=8
+- train.progress=log

@@ -1,0 +1,11 @@
+- experiment=paper
+- algo=ldpd
+- scenario=2
+- density=easy
+- seed=2000
+- teaching.extra_steps=kl
+- teaching.execute=student
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- teaching.episodes=6000
+- train.progress=log

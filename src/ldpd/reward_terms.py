@@ -99,8 +99,8 @@ def episode_terms(ep: dict) -> dict:
     metrics), ``steps``, ``success`` and ``avg_speed``."""
     cfg, road = reward_settings(ep), ep.get("road") or {}
     if "merge_zone" not in road:
-        raise ValueError(f"{ep.get('file')}: episode {ep.get('episode')} has no road "
-                         "description (merge_zone) to place the merge lane")
+        raise ValueError("the recording has no road description (merge_zone) to place the "
+                         "merge lane")
     sums = {k: 0.0 for k in (*TERMS, *HEADWAY_BEHIND, "total")}
     vid = None
     for frame in ep["frames"]:

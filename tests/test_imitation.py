@@ -11,7 +11,7 @@ from ldpd.record import RunRecorder
 from test_record import CONFIG, ROAD
 
 
-def _record(run, rule, episodes=10, steps=20, slots=3, teacher_block=False, seed=0):
+def _record(run, rule, episodes=10, steps=20, slots=3, teacher_block=False, seed=0, k=3):
     """Episodes whose actions follow ``rule(obs)`` (per agent); every action allowed. With
     ``teacher_block`` the actions taken are random and the rule's action is the frame's
     teacher advice (a run while taught), for agent slots 0 and 1 only (-1: no advice)."""
@@ -22,7 +22,7 @@ def _record(run, rule, episodes=10, steps=20, slots=3, teacher_block=False, seed
             rec.start_episode(e, {"seed": e, "phase": "eval", "scenario": 1, "density": "easy",
                                   "n_cav": slots, "n_hv": 0})
             for s in range(steps):
-                obs = rng.standard_normal((slots, 3, 7)).astype(np.float32)
+                obs = rng.standard_normal((slots, k, 7)).astype(np.float32)
                 rule_action = np.array([rule(o) for o in obs], np.int64)
                 frame = {"step": s, "t": 0.2 * s, "vehicles": {
                     "id": np.arange(slots), "kind": np.zeros(slots, np.int8),
@@ -89,6 +89,11 @@ def test_errors_name_the_bad_input(tmp_path, capsys):
     _record(tmp_path / "bad", lambda o: 7, episodes=2)
     with pytest.raises(ImitationError, match="outside 0..4"):
         labelled_steps([tmp_path / "bad"])
+    _record(tmp_path / "other", speed_up_if_clear, episodes=2, k=5)  # another obs layout
+    with pytest.raises(ImitationError, match=r"differ in shape \(\[\(3, 7\), \(5, 7\)\]\)"):
+        labelled_steps([tmp_path / "one", tmp_path / "other"])
+    assert main([str(tmp_path / "one"), str(tmp_path / "other")]) == 2
+    assert "differ in shape" in capsys.readouterr().err
 
 
 def test_the_command_prints_the_ceiling(tmp_path, capsys):

@@ -29,9 +29,9 @@ import sys
 import numpy as np
 
 from ldpd.record.errors import RecordError
+from ldpd.vocab import ACTION_LABELS, N_ACTIONS
 
 PROG = "ldpd.imitation"
-ACTION_NAMES = ("change left", "cruise", "change right", "speed up", "slow down")
 
 
 class ImitationError(ValueError):
@@ -51,6 +51,7 @@ def labelled_steps(paths) -> dict:
             if info.outcome == "incomplete":
                 continue
             ep = load_episode(info.file, info.episode)
+            steps = len(label)
             for f in ep["frames"]:
                 a = f["agents"]
                 alive = np.asarray(a["alive"], bool)
@@ -65,15 +66,21 @@ def labelled_steps(paths) -> dict:
                 mask.append(np.asarray(a["action_mask"], bool)[alive])
                 label.append(act[alive])
                 episode.append(np.full(int(alive.sum()), n_ep))
-            n_ep += 1
+            n_ep += len(label) > steps  # an episode without an acting CAV-step is not one
     if not label:
-        raise ImitationError(f"no finished episode with an acting CAV in {', '.join(map(str, paths))}")
+        raise ImitationError("no finished episode with an acting CAV in "
+                             f"{', '.join(map(str, paths))}")
+    shapes = sorted({o.shape[1:] for o in obs})
+    if len(shapes) > 1:  # e.g. runs recorded with different env.overrides.obs_vehicles
+        raise ImitationError(f"the recordings' observations differ in shape ({shapes}): fit "
+                             "one observation layout at a time")
     out = {"obs": np.concatenate(obs), "mask": np.concatenate(mask),
            "label": np.concatenate(label), "episode": np.concatenate(episode)}
-    bad = ~out["mask"][np.arange(len(out["label"])), np.clip(out["label"], 0, 4)] \
-        | (out["label"] < 0) | (out["label"] > 4)
+    top = N_ACTIONS - 1
+    bad = ~out["mask"][np.arange(len(out["label"])), np.clip(out["label"], 0, top)] \
+        | (out["label"] < 0) | (out["label"] > top)
     if bad.any():
-        raise ImitationError(f"{int(bad.sum())} step(s) label an action outside 0..4 or one "
+        raise ImitationError(f"{int(bad.sum())} step(s) label an action outside 0..{top} or one "
                              "the action mask forbids: not a recording of a driver's actions")
     return out
 
@@ -102,7 +109,7 @@ def fit(data: dict, *, epochs: int = 30, hidden=(128, 128), test_share: float = 
     label = torch.as_tensor(data["label"])
     test = torch.as_tensor(data["episode"] >= n_ep - n_test)
     train_ix, test_ix = (~test).nonzero().squeeze(1), test.nonzero().squeeze(1)
-    net = ActorNet(tuple(obs.shape[1:]), len(ACTION_NAMES), list(hidden))
+    net = ActorNet(tuple(obs.shape[1:]), len(ACTION_LABELS), list(hidden))
     opt = torch.optim.Adam(net.parameters(), lr=lr)
 
     def logits(ix):  # the students' masked categorical: forbidden actions get no mass
@@ -122,16 +129,16 @@ def fit(data: dict, *, epochs: int = 30, hidden=(128, 128), test_share: float = 
             lg = logits(ix)
             p = torch.softmax(lg, -1)[torch.arange(len(ix)), label[ix]]
             hit = lg.argmax(-1) == label[ix]
-            recall = {ACTION_NAMES[k]: float(hit[label[ix] == k].float().mean())
-                      for k in range(len(ACTION_NAMES)) if bool((label[ix] == k).any())}
+            recall = {ACTION_LABELS[k]: float(hit[label[ix] == k].float().mean())
+                      for k in range(len(ACTION_LABELS)) if bool((label[ix] == k).any())}
             return {"steps": int(len(ix)), "accuracy": float(hit.float().mean()),
                     "p_teacher": float(p.mean()),
                     "cross_entropy": float(torch.nn.functional.cross_entropy(lg, label[ix])),
                     "recall": recall}
 
-    shares = np.bincount(data["label"], minlength=len(ACTION_NAMES)) / len(data["label"])
+    shares = np.bincount(data["label"], minlength=len(ACTION_LABELS)) / len(data["label"])
     return {"episodes": n_ep, "test_episodes": n_test, "steps": int(len(label)),
-            "action_shares": {ACTION_NAMES[k]: float(s) for k, s in enumerate(shares)},
+            "action_shares": {ACTION_LABELS[k]: float(s) for k, s in enumerate(shares)},
             "majority": float(shares.max()), "epochs": int(epochs), "seed": int(seed),
             "train": score(train_ix), "test": score(test_ix)}
 

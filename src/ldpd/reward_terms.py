@@ -25,7 +25,7 @@ from __future__ import annotations
 import numpy as np
 
 from ldpd.envs.config import LDPD_DEFAULTS
-from ldpd.envs.reward import leader_gap, reward_arrays
+from ldpd.envs.reward import ahead_gaps, leader_gap, reward_arrays
 from ldpd.envs.scene import CAV, HV
 
 TERMS = ("speed", "headway", "merge", "collision")
@@ -70,8 +70,8 @@ def frame_terms(frame: dict, road: dict, cfg: dict, vid=None) -> dict:
     x, speed = np.asarray(veh["x"], float), np.asarray(veh["speed"], float)
     merge_lane = code.get(road.get("merge_lane"), -1)
     lo, hi = road["merge_zone"]
-    hd = leader_gap(np, x[ego], lane[ego], x, lane, np.ones(len(ids), bool),
-                    cfg["headway_default"])
+    every = np.ones(len(ids), bool)
+    hd = leader_gap(np, x[ego], lane[ego], x, lane, every, cfg["headway_default"])
     r = reward_arrays(np, crashed=np.asarray(veh["crashed"], bool)[ego], speed=speed[ego],
                       headway=hd, on_merge_lane=lane[ego] == merge_lane, x=x[ego],
                       merge_end=float(hi), merge_length=float(hi) - float(lo),
@@ -83,9 +83,9 @@ def frame_terms(frame: dict, road: dict, cfg: dict, vid=None) -> dict:
          "headway": cfg["headway_weight"], "merge": cfg["merge_weight"]}
     out = {k: float(w[k] * r[k].mean()) for k in TERMS}
     # who each ego's leader is: the nearest vehicle ahead in its lane, as leader_gap finds it
-    ahead = (lane[None, :] == lane[ego][:, None]) & (x[None, :] > x[ego][:, None])
-    lead = np.where(ahead, x[None, :] - x[ego][:, None], np.inf).argmin(axis=1)
-    lead_kind = np.where(ahead.any(axis=1), np.asarray(veh["kind"])[lead], -1)
+    gaps = ahead_gaps(np, x[ego], lane[ego], x, lane, every)
+    lead_kind = np.where(np.isfinite(gaps).any(axis=1),
+                         np.asarray(veh["kind"])[gaps.argmin(axis=1)], -1)
     h = w["headway"] * r["headway"]
     out["behind_hv"] = float(np.where(lead_kind == HV, h, 0.0).mean())
     out["behind_cav"] = float(np.where(lead_kind == CAV, h, 0.0).mean())

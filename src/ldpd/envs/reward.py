@@ -20,13 +20,19 @@ import numpy as np
 from .road import RoadSpec
 
 
+def ahead_gaps(xp, ego_x, ego_lane, x, lane, present):
+    """``[..., A, N]``: the gap (m, centre to centre) from each ego ``[..., A]`` to each of the
+    ``[..., N]`` vehicles that is ``present``, in its lane and ahead of it; inf for the others."""
+    ahead = (present[..., None, :] & (lane[..., None, :] == ego_lane[..., :, None])
+             & (x[..., None, :] > ego_x[..., :, None]))
+    return xp.where(ahead, x[..., None, :] - ego_x[..., :, None], np.inf)
+
+
 def leader_gap(xp, ego_x, ego_lane, x, lane, present, default: float):
     """Gap (m, centre to centre) from each ego ``[..., A]`` to the nearest vehicle ahead in
     its lane among ``[..., N]`` (``present`` ones), ``default`` when there is none."""
-    ahead = (present[..., None, :] & (lane[..., None, :] == ego_lane[..., :, None])
-             & (x[..., None, :] > ego_x[..., :, None]))
-    gap = xp.where(ahead, x[..., None, :] - ego_x[..., :, None], np.inf)
-    return xp.minimum(xp.amin(gap, axis=-1), float(default))
+    return xp.minimum(xp.amin(ahead_gaps(xp, ego_x, ego_lane, x, lane, present), axis=-1),
+                      float(default))
 
 
 def reward_arrays(xp, *, crashed, speed, headway, on_merge_lane, x, merge_end: float,

@@ -376,3 +376,61 @@ def test_predictions_roll_the_road_on_as_the_env_does():
         assert stack_scenes([sc]).sim_state().remove_exited is (not keep)
     with pytest.raises(ValueError, match="remove_exited"):
         stack_scenes([scene, dataclasses.replace(scene, remove_exited=True)])
+
+
+@pytest.mark.parametrize("backend", ["numpy", "torch"])
+def test_target_speed_column_on_both_backends(backend):
+    """env obs_target_speed=true: an 8th column, the ego's target speed over obs_scale.v (45) in
+    its own row, 0 in the neighbours' rows and in empty slots; the other 7 columns are the
+    paper's observation unchanged; the batched env's equals MergeEnv's along an episode in
+    which the set points move (FASTER / SLOWER)."""
+    base = {"scenario": 1, "density": "medium", "terminate_on": "never"}
+    cfg = {**base, "obs_target_speed": True}
+    env, plain = MergeEnv(cfg), MergeEnv(base)
+    be = BatchedMergeEnv(cfg, num_envs=1, seed=0, array_backend=backend, pet=False)
+    assert env.observation_space.shape[-1] == 8
+    assert be.observation_spec["agents", "observation"].shape[-1] == 8
+    env.reset(seed=7)
+    plain.reset(seed=7)
+    rng = np.random.default_rng(1)
+    seen = set()
+    for _ in range(40):
+        obs = env._observe()
+        alive = np.flatnonzero(env._alive)
+        assert obs.shape == (env.n_slots, 5, 8)
+        assert np.array_equal(obs[..., :7], plain._observe())
+        ts = np.array([env.cavs[i].target_speed for i in alive])
+        assert np.allclose(obs[alive, 0, 7] * 45.0, ts, atol=1e-5)
+        assert set(np.round(ts, 6)) <= {10.0, 15.0, 20.0, 25.0, 30.0}
+        seen |= set(np.round(ts, 6))
+        assert (obs[:, 1:, 7] == 0).all()
+        assert (obs[np.setdiff1d(np.arange(env.n_slots), alive)] == 0).all()
+        be.load_state(0, SimState.from_env(env))
+        assert np.allclose(np.asarray(be.observation()[0], dtype=np.float32), obs, atol=1e-6)
+        a = _valid(rng, env.action_masks())
+        env.step(a)
+        plain.step(a)
+        if env.done:
+            break
+    assert len(seen) >= 3  # the set points moved, so the column did
+
+
+def test_target_speed_column_through_make_env_and_workers():
+    """The column reaches the TorchRL env of each backend with the specs to match (the
+    workers' shared buffers too), and a non-boolean value is refused by name."""
+    from ldpd.envs.config import ConfigError
+
+    for kw in ({"backend": "batched", "num_envs": 2}, {"backend": "batched", "num_envs": 2,
+                                                         "workers": 2}):
+        env = make_env(1, "easy", seed=0, obs_target_speed=True, **kw)
+        try:
+            check_env_specs(env)
+            td = env.reset()
+            obs = td["agents", "observation"]
+            assert obs.shape[-1] == 8
+            live = td["agents", "alive"]
+            assert torch.all(obs[live][:, 0, 7] * 45 >= 10.0 - 1e-5)
+        finally:
+            env.close()
+    with pytest.raises(ConfigError, match="obs_target_speed='yes': expected true or false"):
+        MergeEnv({"obs_target_speed": "yes"})

@@ -15,6 +15,8 @@ from ldpd.vocab import ACTION_LABELS, ACTIONS  # noqa: F401  (re-exported: the e
 SCENARIOS = (1, 2)
 # the columns of a CAV's observation rows and of the critic's global state rows (both backends)
 OBS_FEATURES = ("presence", "x", "y", "vx", "vy", "cos_h", "sin_h")
+# with obs_target_speed: one more column, the ego's target speed (obs_features)
+TARGET_SPEED_FEATURE = "target_v"
 STATE_FEATURES = ("presence", "is_cav", "x", "y", "vx", "vy", "cos_h", "sin_h")
 DENSITIES = ("easy", "medium", "hard")
 TERMINATE_ON = ("cav_crash", "any_crash", "never")
@@ -85,6 +87,9 @@ LDPD_DEFAULTS: dict[str, Any] = {
     "perception_distance": 180.0,
     "obs_scale": {"x": 150.0, "y": 12.0, "v": 45.0},
     "obs_clip": False,
+    # Not the paper's (eq. 1 has kinematics only): also observe the ego's target speed, the set
+    # point FASTER / SLOWER move, which the teacher reads and the kinematics do not carry.
+    "obs_target_speed": False,
     "observation_backend": "numpy",
     # Vectorised closest-lane search and collision broad phase (same results as highway-env's
     # loops); False runs highway-env's own Road, for benchmarks and cross-checks.
@@ -230,6 +235,13 @@ def validate_config(overrides: dict | None, base: dict | None = None) -> dict:
     if not isinstance(scale, dict) or set(scale) != {"x", "y", "v"} or min(scale.values()) <= 0:
         raise ConfigError(f"obs_scale={scale!r}: expected positive {{x, y, v}}")
     return cfg
+
+
+def obs_features(cfg: dict) -> tuple[str, ...]:
+    """The columns of an observation row under ``cfg``: ``OBS_FEATURES``, then with
+    ``obs_target_speed`` the ego's target speed over ``obs_scale.v`` (in the ego row; 0 in the
+    neighbours' rows, whose set points an agent does not see)."""
+    return OBS_FEATURES + ((TARGET_SPEED_FEATURE,) if cfg.get("obs_target_speed") else ())
 
 
 def cav_range(cfg: dict) -> list[int]:

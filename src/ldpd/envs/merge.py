@@ -74,7 +74,7 @@ class MergeEnv(AbstractEnv):
         self.config["simulation_frequency"] = self.cfg["simulation_frequency"]
 
     def define_spaces(self) -> None:
-        k, f = self.cfg["obs_vehicles"], len(OBS_FEATURES)
+        k, f = self.cfg["obs_vehicles"], len(C.obs_features(self.cfg))
         self.observation_space = spaces.Box(-np.inf, np.inf, (self.n_slots, k, f), np.float32)
         self.action_space = spaces.MultiDiscrete([N_ACTIONS] * self.n_slots)
         self.observation_type = None
@@ -248,10 +248,19 @@ class MergeEnv(AbstractEnv):
         if self.cfg["observation_backend"] == "highway":
             for i in np.flatnonzero(self._alive):
                 obs[i] = self._stock_obs[i].observe()
-            return obs
+        elif self.road.vehicles:
+            self._kinematics(obs)
+        if self.cfg["obs_target_speed"]:  # the set point, in the ego row (C.obs_features)
+            col = np.zeros((self.n_slots, k, 1), dtype=np.float32)
+            for i in np.flatnonzero(self._alive):
+                col[i, 0, 0] = self.cavs[i].target_speed / self.cfg["obs_scale"]["v"]
+            obs = np.concatenate([obs, col], axis=2)
+        return obs
+
+    def _kinematics(self, obs: np.ndarray) -> None:
+        """Fill ``obs`` [A, K, 7] with the live agents' kinematics rows (paper eq. 1)."""
+        k = obs.shape[1]
         vehicles = self.road.vehicles
-        if not vehicles:
-            return obs
         arr = vehicle_arrays(vehicles)
         rows = {id(v): r for r, v in enumerate(vehicles)}
         s = self.cfg["obs_scale"]
@@ -264,7 +273,6 @@ class MergeEnv(AbstractEnv):
             r = rows[id(ego)]
             obs[i] = kinematics_rows(feats, pos, r, ego.lane.start[0], k, self.PERCEPTION_DISTANCE,
                                      scale, bool(self.cfg["obs_clip"]))
-        return obs
 
     def action_masks(self) -> np.ndarray:
         """Available actions per slot, as highway-env's DiscreteMetaAction defines them."""

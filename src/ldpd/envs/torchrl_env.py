@@ -40,12 +40,14 @@ from .scene import Scene
 
 
 def merge_specs(batch_shape, n_agents: int, k_obs: int, n_state: int,
-                device: str | torch.device = "cpu", regional: bool = False) -> dict[str, Composite]:
+                device: str | torch.device = "cpu", regional: bool = False,
+                n_features: int = len(OBS_FEATURES)) -> dict[str, Composite]:
     """The TorchRL specs of an ldpd env of batch ``batch_shape`` (``()`` for ``MergeTorchEnv``,
     ``(B,)`` for the batched envs): ``observation_spec``, ``action_spec``, ``reward_spec`` and
     ``done_spec``, each a ``Composite`` of that batch shape, its ``"agents"`` group of shape
     ``(*batch_shape, n_agents)`` (the keys in the module docstring); with ``regional`` a
-    second reward, ``("agents", "regional_reward")``."""
+    second reward, ``("agents", "regional_reward")``; ``n_features`` observation columns
+    (``ldpd.envs.config.obs_features``)."""
     bs, A = tuple(batch_shape), int(n_agents)
     ag = (*bs, A)
     rewards = [REWARD[1]] + ([REGIONAL_REWARD[1]] if regional else [])
@@ -56,7 +58,7 @@ def merge_specs(batch_shape, n_agents: int, k_obs: int, n_state: int,
     return {
         "observation_spec": Composite({
             AGENTS: agents(**{
-                OBSERVATION[1]: Unbounded(shape=(*ag, k_obs, len(OBS_FEATURES)),
+                OBSERVATION[1]: Unbounded(shape=(*ag, k_obs, int(n_features)),
                                           dtype=torch.float32, device=device),
                 ACTION_MASK[1]: Binary(n=N_ACTIONS, shape=(*ag, N_ACTIONS), dtype=torch.bool,
                                        device=device),
@@ -109,7 +111,8 @@ class MergeEnvBase(EnvBase):
         self.n_state = C.max_vehicles(cfg)
         self.k_obs = int(cfg["obs_vehicles"])
         specs = merge_specs(self.batch_size, self.n_agents, self.k_obs, self.n_state, self.device,
-                            regional=bool(cfg["regional_reward"]))
+                            regional=bool(cfg["regional_reward"]),
+                            n_features=len(C.obs_features(cfg)))
         for name, spec in specs.items():
             setattr(self, name, spec)
 

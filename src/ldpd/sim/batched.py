@@ -375,6 +375,10 @@ class BatchedMergeEnv(BatchedEnvBase):
         out = xp.concatenate([ego[:, :, None, :], rel], axis=2) / self._scale
         if self.cfg["obs_clip"]:
             out[..., 1:5] = xp.clip(out[..., 1:5], -1, 1)
+        if self.cfg["obs_target_speed"]:  # the ego's set point, in its row (C.obs_features)
+            col = xp.zeros((B, A, K, 1))
+            col[:, :, 0, 0] = self._blocks(st.target_speed)[e][:, :A] / self._scale[3]
+            out = xp.concatenate([out, col], axis=3)
         out = xp.where(self.alive[e][:, :, None, None], out, 0.0)
         return out
 

@@ -34,7 +34,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from ldpd.envs import config as C
-from ldpd.envs.config import OBS_FEATURES, STATE_FEATURES
+from ldpd.envs.config import STATE_FEATURES
 from ldpd.envs.scene import Scene
 from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISODE_KEYS,
                         N_ACTIONS, OBSERVATION, REGIONAL_REWARD, REWARD, STATE, TERMINATED,
@@ -171,7 +171,7 @@ class WorkerBatchedEnv(BatchedEnvBase):
         self.offsets = np.cumsum([0] + sizes)
         self._owner = np.repeat(np.arange(W), sizes)
         ctx = mp.get_context("fork")
-        F = len(OBS_FEATURES)
+        F = len(C.obs_features(cfg))
         self._bufs = {k: _shared(ctx, dt, (B, *shape(A, K, F, S)))
                       for k, (dt, shape) in _BUFFERS.items()}
         self._conns, self._procs = [], []

@@ -188,6 +188,25 @@ def test_evaluate_checkpoint_on_another_density(runs):
     assert junk.returncode == 2 and "junk.pt" in junk.stderr and "Traceback" not in junk.stderr
 
 
+def test_evaluate_takes_the_checkpoints_observation(tmp_path):
+    """A run trained with env.overrides.obs_target_speed=true (8 observation columns) evaluates
+    as it was trained without naming the key again (the same reward on the same seeds as its
+    own final evaluation), and with the key set apart fails with the key and value named."""
+    run = train(tmp_path, "ts", "train.episodes=3", SHORT, "+env.overrides.obs_target_speed=true")
+    own = json.loads((run / "eval.json").read_text())
+    out = tmp_path / "again"
+    r = cli("ldpd.evaluate", f"checkpoint={run}", SHORT, "eval.seeds=[0,20]", f"hydra.run.dir={out}",
+            cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    again = json.loads((out / "eval.json").read_text())
+    assert again["reward"] == pytest.approx(own["reward"], abs=1e-9)
+    assert "env.obs_target_speed=True" in again["trained_on"]["method"]
+    bad = cli("ldpd.evaluate", f"checkpoint={run}", SHORT, "+env.overrides.obs_target_speed=false",
+              f"hydra.run.dir={out}2", cwd=tmp_path)
+    assert bad.returncode == 2 and "Traceback" not in bad.stderr
+    assert "(5, 7)" in bad.stderr and "env.overrides.obs_target_speed=True" in bad.stderr
+
+
 def test_wandb_offline_logger(tmp_path):
     run_dir = tmp_path / "wb"
     r = cli("ldpd.run", "experiment=smoke", "train.episodes=3", "logger=wandb", SHORT,

@@ -23,13 +23,14 @@ os.environ.setdefault("LITELLM_LOCAL_MODEL_COST_MAP", "True")
 import hydra  # noqa: E402
 import torch  # noqa: E402
 from hydra.core.hydra_config import HydraConfig  # noqa: E402
-from omegaconf import DictConfig, OmegaConf  # noqa: E402
+from omegaconf import DictConfig, OmegaConf, open_dict  # noqa: E402
 
 from ldpd.config import (ExperimentConfigError, algo_config, check, conf_dir, env_overrides,  # noqa: E402
                          register)
 from ldpd.dilu import DiLuConfig, DiLuDriver  # noqa: E402
 from ldpd.schema import nested_config  # noqa: E402
-from ldpd.envs.config import RUN_ENV_KEYS, ConfigError, run_env_value  # noqa: E402
+from ldpd.envs.config import (OBSERVATION_KEYS, RUN_ENV_KEYS, ConfigError,  # noqa: E402
+                              run_env_value)
 from ldpd.evaluation import run_episodes, student_act, summarise  # noqa: E402
 from ldpd.record import RunRecorder  # noqa: E402
 from ldpd.teacher.llm import LLMSetupError  # noqa: E402
@@ -149,12 +150,26 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
         for k in RUN_ENV_KEYS:  # the HVs it was trained among and its episode's end, whose
             if not _overridden((f"env.{k}", f"env.overrides.{k}")):  # defaults changed
                 cfg.env[k] = run_env_value(trained, k)  # (docs/env.md)
+        trained_over = (trained.get("env") or {}).get("overrides") or {}
+        with open_dict(cfg.env.overrides):  # its actor reads observations made its way
+            for k in OBSERVATION_KEYS:
+                if k in trained_over and not _overridden((f"env.overrides.{k}",)):
+                    cfg.env.overrides[k] = trained_over[k]
         cfg.algo = algo_config(trained["algo"])
         check(cfg)
         device = resolve_device(str(cfg.device))
         env = _eval_env(cfg, device)
         algo = build_students(cfg, env, device)
-        algo.actor.load_state_dict(state["algo"]["actor"])
+        try:
+            algo.actor.load_state_dict(state["algo"]["actor"])
+        except RuntimeError as e:  # e.g. env.overrides.obs_vehicles set apart from the training's
+            shape = tuple(env.observation_spec["agents", "observation"].shape[-2:])
+            raise ValueError(
+                f"checkpoint {str(cfg.checkpoint)!r} does not fit this env's observation "
+                f"{shape} (vehicles x features): it was trained with "
+                + ", ".join(f"env.overrides.{k}={trained_over[k]!r}" for k in OBSERVATION_KEYS
+                            if k in trained_over) + " (the rest at their defaults); "
+                f"evaluate it with those ({str(e).splitlines()[0]})") from None
         act = student_act(algo.actor, bool(cfg.eval.deterministic), device)
         name = trained["algo"]["name"]
         extra = {"checkpoint": str(cfg.checkpoint), "trained_on": {

@@ -237,6 +237,12 @@ def validate_config(overrides: dict | None, base: dict | None = None) -> dict:
     return cfg
 
 
+#: the env keys that shape what a student sees: a checkpoint's actor runs only on observations
+#: made with its own values (``ldpd.evaluate`` takes them from the checkpoint's config)
+OBSERVATION_KEYS = ("obs_vehicles", "obs_target_speed", "obs_scale", "obs_clip",
+                    "perception_distance", "observation_backend")
+
+
 def obs_features(cfg: dict) -> tuple[str, ...]:
     """The columns of an observation row under ``cfg``: ``OBS_FEATURES``, then with
     ``obs_target_speed`` the ego's target speed over ``obs_scale.v`` (in the ego row; 0 in the

@@ -240,7 +240,7 @@ def validate_config(overrides: dict | None, base: dict | None = None) -> dict:
 #: the env keys that shape what a student sees: a checkpoint's actor runs only on observations
 #: made with its own values (``ldpd.evaluate`` takes them from the checkpoint's config)
 OBSERVATION_KEYS = ("obs_vehicles", "obs_target_speed", "obs_scale", "obs_clip",
-                    "perception_distance", "observation_backend")
+                    "perception_distance")
 
 
 def obs_features(cfg: dict) -> tuple[str, ...]:

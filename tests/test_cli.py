@@ -156,6 +156,8 @@ def test_sweep_two_seeds(tmp_path, launcher):
     ("+env.overrides.lane_widht=3", ["lane_widht", "lane_width"], 2),
     ("env.workers=2 env.backend=highway", ["env.workers=2", "env.backend=batched"], 2),
     ("env.workers=0", ["env.workers=0", "> 0"], 2),
+    ("algo=ldpd teaching.lambda_floor=20", ["teaching.lambda_floor=20", "teaching.lambda0=10"], 2),
+    ("algo=ldpd teaching.lambda_floor=1", ["teaching.lambda_floor=1", "teaching.execute=student"], 2),
 ])
 def test_bad_overrides_fail_before_work(tmp_path, override, words, rc):
     r = cli("ldpd.run", *override.split(), "experiment=smoke", f"hydra.run.dir={tmp_path}/bad",
@@ -239,6 +241,17 @@ def test_ldpd_distils_then_stops_calling_the_teacher(tmp_path):
     for key in ("loss_objective", "loss_kl_teacher", "train_reward", "teacher/decisions",
                 "teacher/cav_decisions", "teacher/corrections", "teacher/fallbacks"):
         assert v_during[key] == r_during[key], key
+
+
+def test_lambda_floor_keeps_the_teacher_after_teaching(tmp_path):
+    """teaching.lambda_floor=0.5: after the teaching phase lambda stays at 0.5, the KL term
+    stays in the loss and the teacher goes on deciding; the students act throughout."""
+    d = train(tmp_path, "floor", "algo=ldpd", "teaching.episodes=3", "train.episodes=6",
+              "teaching.execute=student", "teaching.lambda_floor=0.5", SHORT)
+    during, after = rows(d)[1], rows(d)[2]
+    assert int(after["episode"]) >= 6
+    assert float(after["kl_weight"]) == 0.5 and float(after["loss_kl_teacher"]) > 0
+    assert float(after["teacher/decisions"]) > float(during["teacher/decisions"]) > 0
 
 
 def test_ldpd_with_an_llm_teacher_over_http(tmp_path, fake_llm):

@@ -193,6 +193,15 @@ def test_lambda_schedule_linear_to_zero():
     assert kl_weight(2000, 10.0, 2000) == 0.0 and kl_weight(5000, 10.0, 2000) == 0.0
 
 
+def test_lambda_floor_holds_the_schedule_up():
+    """teaching.lambda_floor: the paper's line down to the floor, then the floor to the end."""
+    assert kl_weight(0, 10.0, 2000, floor=0.5) == 10.0
+    assert kl_weight(1000, 10.0, 2000, floor=0.5) == pytest.approx(5.0)
+    assert kl_weight(1950, 10.0, 2000, floor=0.5) == 0.5  # the line is at 0.25 here
+    assert kl_weight(2000, 10.0, 2000, floor=0.5) == 0.5 == kl_weight(19999, 10.0, 2000, 0.5)
+    assert kl_weight(10, 10.0, 0, floor=0.5) == 0.5  # no teaching phase: the floor throughout
+
+
 # ------------------------------------------------------------------ diagnostics (CleanRL's)
 def record_policy_diagnostics(algo):
     """Wrap ``policy_diagnostics`` to keep every minibatch's values (and the parameters it saw)."""

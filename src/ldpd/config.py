@@ -185,7 +185,7 @@ POSITIVE = ("algo.lr", "algo.critic_lr", "algo.rms_eps", "algo.max_grad_norm",
             "teacher.max_turns", "teacher.max_tokens", "teacher.concurrency", "teacher.query_k", "safety.n_step",
             "safety.margin_cap")
 NON_NEGATIVE = ("algo.entropy_coeff", "algo.critic_coeff", "teaching.episodes",
-                "teaching.lambda0", "teaching.label_wait_s", "teacher.epsilon", "teacher.num_retries",
+                "teaching.lambda0", "teaching.lambda_floor", "teaching.label_wait_s", "teacher.epsilon", "teacher.num_retries",
                 "teacher.temperature", "safety.noise_std", "record.train_every")
 
 
@@ -230,6 +230,16 @@ def check(cfg: Any) -> None:
         raise ExperimentConfigError(
             f"teaching.labels=async with teaching.execute={cfg.teaching.execute}: the teacher's "
             "action is executed at the step it labels; asynchronous labels need "
+            "teaching.execute=student")
+    floor = cfg.teaching.lambda_floor
+    if floor > cfg.teaching.lambda0:
+        raise ExperimentConfigError(
+            f"teaching.lambda_floor={floor!r} above teaching.lambda0={cfg.teaching.lambda0!r}: "
+            "the floor is what lambda decays to, at most lambda0")
+    if floor > 0 and cfg.teaching.execute != Execute.student:
+        raise ExperimentConfigError(
+            f"teaching.lambda_floor={floor!r} with teaching.execute={cfg.teaching.execute}: the "
+            "teacher would drive to the end and the students never act; use "
             "teaching.execute=student")
     use_tools_value(t.use_tools)
     from ldpd.native import kernel  # the environment's LDPD_SIM_KERNEL, before any work

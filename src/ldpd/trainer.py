@@ -337,7 +337,13 @@ class Trainer:
     def kl_weight(self) -> float:
         if self.teacher_cfg is None:
             return 0.0
-        return kl_weight(self.episode, self.cfg.teaching.lambda0, int(self.cfg.teaching.episodes))
+        t = self.cfg.teaching
+        return kl_weight(self.episode, t.lambda0, int(t.episodes), float(t.lambda_floor))
+
+    def teaching_phase(self) -> bool:
+        """The first ``teaching.episodes`` (the extra steps'); a ``lambda_floor`` keeps the
+        KL term, not the phase, after them."""
+        return self.teacher_cfg is not None and self.episode < int(self.cfg.teaching.episodes)
 
     def _eval_env(self, n: int):
         """The evaluation env for ``n`` seeds at once (highway: one env, seeds in turn)."""
@@ -410,6 +416,7 @@ class Trainer:
         cfg, progress = self.cfg, self.progress
         total = int(cfg.train.episodes)
         w = self.kl_weight()  # the schedule at the start of this batch
+        taught = w > 0 and self.teaching_phase()
         done = batch.get(("next", DONE)).squeeze(-1)
         finished = batch.get(("next", EPISODE))[done]
         self.episode += int(done.sum())
@@ -419,12 +426,13 @@ class Trainer:
                             finished.get("success").reshape(-1))]
         self.recent = self.recent[-50:]
         steps = {}
-        if w > 0:  # teaching: more gradient steps per batch (see TeachingConfig)
+        if taught:  # teaching: more gradient steps per batch (see TeachingConfig)
             steps = {"epochs": max(int(cfg.algo.epochs), int(cfg.teaching.update_epochs)),
                      "minibatches": max(int(cfg.algo.minibatches),
                                         int(cfg.teaching.update_minibatches))}
             if cfg.teaching.extra_steps == "kl":  # beyond the algorithm's own steps: KL only
                 steps["kl_only_after"] = int(cfg.algo.epochs) * int(cfg.algo.minibatches)
+        if w > 0:
             advice = teacher_transform(self.env)
             if advice is not None:  # asynchronous labels: what has arrived by now
                 advice.fill(batch, float(cfg.teaching.label_wait_s))
@@ -434,7 +442,7 @@ class Trainer:
         per_part = [self.algo.update(part, kl_weight=w, **steps) for part in parts]
         logs = {k: float(np.nanmean([p[k] for p in per_part if k in p]))
                 for k in per_part[-1]} if len(per_part) > 1 else per_part[0]
-        if w > 0:
+        if taught:
             self._teaching_line(progress)
         self._set_teaching()
         logs["kl_weight"] = w

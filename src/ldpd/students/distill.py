@@ -37,8 +37,10 @@ def kl_to_teacher(actor, td: TensorDictBase) -> torch.Tensor | None:
     return kl[valid].mean()
 
 
-def kl_weight(episode: int, lambda0: float, teaching_episodes: int) -> float:
-    """Linear decay from lambda0 at episode 0 to zero at the end of the teaching phase."""
+def kl_weight(episode: int, lambda0: float, teaching_episodes: int,
+              floor: float = 0.0) -> float:
+    """Linear decay from lambda0 at episode 0 to zero at the end of the teaching phase (the
+    paper), never below ``floor`` (``teaching.lambda_floor``, 0 in the paper)."""
     if teaching_episodes <= 0 or episode >= teaching_episodes:
-        return 0.0
-    return float(lambda0) * (1.0 - episode / teaching_episodes)
+        return float(floor)
+    return max(float(lambda0) * (1.0 - episode / teaching_episodes), float(floor))

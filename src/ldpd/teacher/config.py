@@ -117,6 +117,10 @@ class TeachingConfig:
 
     episodes: int = 2000  # the teaching phase (paper: the first 2 000 of 20 000)
     lambda0: float = 10.0  # the KL weight at episode 0, decaying linearly to 0 at `episodes`
+    # Not the paper's (its students learn alone after teaching): lambda never falls below this,
+    # so the teacher keeps labelling and the students keep lambda_floor x KL to the end. The
+    # extra steps stay in the teaching phase; needs execute=student (else the teacher drives).
+    lambda_floor: float = 0.0
     execute: Execute = Execute.teacher  # whose action drives the env while teaching
     # Gradient steps per batch while teaching (epochs x minibatches). The paper's Algorithm 2
     # updates the students inside the time-step loop of the teaching phase; one update per

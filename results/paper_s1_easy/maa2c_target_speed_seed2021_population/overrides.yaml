@@ -1,0 +1,7 @@
+- experiment=paper
+- algo=maa2c
+- scenario=1
+- density=easy
+- seed=2021
+- +env.overrides.obs_target_speed=True
+- train.progress=log

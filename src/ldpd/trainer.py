@@ -381,7 +381,7 @@ class Trainer:
     def _set_teaching(self) -> None:
         t = teacher_transform(self.env)
         if t is not None:
-            on = self.kl_weight() > 0  # off after teaching (no more LLM calls) unless a lambda_floor keeps it
+            on = self.kl_weight() > 0  # off after teaching unless a lambda_floor keeps it
             if self.group is None:
                 t.active = on
             else:

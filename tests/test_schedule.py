@@ -24,3 +24,28 @@ def test_update_schedule_one_update_per_episode_at_any_num_envs(tmp_path, schedu
     t.algo.update = spy
     t.train()
     assert seen[:len(shapes)] == shapes and len(seen) % len(shapes) == 0
+
+
+def test_lambda_floor_keeps_the_kl_term_not_the_extra_steps(tmp_path):
+    """teaching.lambda_floor=0.5: the batches of the teaching phase get the teaching steps
+    (4 x 4, KL-only beyond the algorithm's 1 x 1) and lambda from 10 down; every batch after it
+    gets lambda 0.5 and the algorithm's own steps."""
+    cfg = compose_config(["experiment=smoke", "algo=ldpd", "env.num_envs=2", "train.progress=none",
+                          "+env.overrides.duration=8", "teaching.episodes=3", "train.episodes=8",
+                          "teaching.execute=student", "teaching.extra_steps=kl",
+                          "teaching.lambda_floor=0.5"])
+    t = Trainer(cfg, tmp_path / "floor")
+    seen = []
+    update = t.algo.update
+
+    def spy(batch, kl_weight=0.0, **steps):
+        seen.append((kl_weight, steps))
+        return update(batch, kl_weight=kl_weight, **steps)
+
+    t.algo.update = spy
+    t.train()
+    taught = [s for w, s in seen if w > 0.5]
+    after = [(w, s) for w, s in seen if w <= 0.5]
+    assert taught and after and seen[0][0] == 10.0
+    assert all(s == {"epochs": 4, "minibatches": 4, "kl_only_after": 1} for s in taught)
+    assert all(w == 0.5 and s == {} for w, s in after)

@@ -46,7 +46,10 @@ DRIVERS = ("expert", "llm", "dilu", "random")
 
 
 def _overridden(keys: tuple[str, ...]) -> bool:
-    return any(o.split("=", 1)[0].lstrip("+~") in keys for o in HydraConfig.get().overrides.task)
+    """Whether the command line sets one of ``keys`` or a key under one (``env.overrides.
+    obs_scale.v=40`` sets ``env.overrides.obs_scale``)."""
+    paths = [o.split("=", 1)[0].lstrip("+~") for o in HydraConfig.get().overrides.task]
+    return any(p == k or p.startswith(k + ".") for p in paths for k in keys)
 
 
 class TeacherDriver:

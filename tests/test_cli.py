@@ -158,6 +158,10 @@ def test_sweep_two_seeds(tmp_path, launcher):
     ("env.workers=0", ["env.workers=0", "> 0"], 2),
     ("algo=ldpd teaching.lambda_floor=20", ["teaching.lambda_floor=20", "teaching.lambda0=10"], 2),
     ("algo=ldpd teaching.lambda_floor=1", ["teaching.lambda_floor=1", "teaching.execute=student"], 2),
+    ("algo=ldpd teaching.execute=student teaching.lambda_floor_until=5000",
+     ["teaching.lambda_floor_until=5000", "teaching.lambda_floor > 0"], 2),
+    ("algo=ldpd teaching.execute=student teaching.lambda_floor=1 teaching.lambda_floor_until=2",
+     ["teaching.lambda_floor_until=2", "teaching.episodes=3"], 2),
 ])
 def test_bad_overrides_fail_before_work(tmp_path, override, words, rc):
     r = cli("ldpd.run", *override.split(), "experiment=smoke", f"hydra.run.dir={tmp_path}/bad",

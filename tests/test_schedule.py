@@ -49,3 +49,31 @@ def test_lambda_floor_keeps_the_kl_term_not_the_extra_steps(tmp_path):
     assert taught and after and seen[0][0] == 10.0
     assert all(s == {"epochs": 4, "minibatches": 4, "kl_only_after": 1} for s in taught)
     assert all(w == 0.5 and s == {} for w, s in after)
+
+
+def test_lambda_floor_until_decays_the_floor_and_then_turns_the_teacher_off(tmp_path):
+    """teaching.lambda_floor=0.5 teaching.lambda_floor_until=6 with 2 envs a batch (the first
+    batches start at episodes 0, 2, 4, 6): lambda 10 while taught, the floor 0.5 at episode 2,
+    half of it at 4 (half way from 2 to 6), then 0 and no new teacher labels in the batches."""
+    from ldpd.vocab import TEACHER_VALID
+
+    cfg = compose_config(["experiment=smoke", "algo=ldpd", "env.num_envs=2", "train.progress=none",
+                          "+env.overrides.duration=8", "teaching.episodes=2", "train.episodes=10",
+                          "teaching.execute=student", "teaching.lambda_floor=0.5",
+                          "teaching.lambda_floor_until=6"])
+    t = Trainer(cfg, tmp_path / "until")
+    seen = []
+    update = t.algo.update
+
+    def spy(batch, kl_weight=0.0, **steps):
+        # the first step of a batch is the previous one's last observation, labelled before
+        # the switch; from the second on, labels are this batch's
+        labelled = bool(batch.get(TEACHER_VALID)[:, 1:].any())
+        seen.append((kl_weight, labelled))
+        return update(batch, kl_weight=kl_weight, **steps)
+
+    t.algo.update = spy
+    t.train()
+    assert [w for w, _ in seen[:4]] == pytest.approx([10.0, 0.5, 0.25, 0.0])
+    assert [labelled for _, labelled in seen[:3]] == [True, True, True]
+    assert all(w == 0.0 and not labelled for w, labelled in seen[3:])

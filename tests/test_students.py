@@ -202,6 +202,18 @@ def test_lambda_floor_holds_the_schedule_up():
     assert kl_weight(10, 10.0, 0, floor=0.5) == 0.5  # no teaching phase: the floor throughout
 
 
+def test_lambda_floor_until_decays_the_floor_to_zero():
+    """teaching.lambda_floor_until=10000: the floor falls linearly from the end of teaching
+    (episode 2 000) to 0 at episode 10 000, and stays 0 (the teacher off) after it."""
+    assert kl_weight(1000, 10.0, 2000, 1.0, floor_until=10000) == pytest.approx(5.0)
+    assert kl_weight(1950, 10.0, 2000, 1.0, floor_until=10000) == 1.0  # the floor, not 0.25
+    assert kl_weight(2000, 10.0, 2000, 1.0, floor_until=10000) == 1.0
+    assert kl_weight(6000, 10.0, 2000, 1.0, floor_until=10000) == pytest.approx(0.5)
+    assert kl_weight(9000, 10.0, 2000, 1.0, floor_until=10000) == pytest.approx(0.125)
+    assert kl_weight(10000, 10.0, 2000, 1.0, floor_until=10000) == 0.0
+    assert kl_weight(19999, 10.0, 2000, 1.0, floor_until=10000) == 0.0
+
+
 # ------------------------------------------------------------------ diagnostics (CleanRL's)
 def record_policy_diagnostics(algo):
     """Wrap ``policy_diagnostics`` to keep every minibatch's values (and the parameters it saw)."""

@@ -185,7 +185,8 @@ POSITIVE = ("algo.lr", "algo.critic_lr", "algo.rms_eps", "algo.max_grad_norm",
             "teacher.max_turns", "teacher.max_tokens", "teacher.concurrency", "teacher.query_k", "safety.n_step",
             "safety.margin_cap")
 NON_NEGATIVE = ("algo.entropy_coeff", "algo.critic_coeff", "teaching.episodes",
-                "teaching.lambda0", "teaching.lambda_floor", "teaching.label_wait_s", "teacher.epsilon", "teacher.num_retries",
+                "teaching.lambda0", "teaching.lambda_floor", "teaching.lambda_floor_until",
+                "teaching.label_wait_s", "teacher.epsilon", "teacher.num_retries",
                 "teacher.temperature", "safety.noise_std", "record.train_every")
 
 
@@ -241,6 +242,12 @@ def check(cfg: Any) -> None:
             f"teaching.lambda_floor={floor!r} with teaching.execute={cfg.teaching.execute}: the "
             "teacher would drive to the end and the students never act; use "
             "teaching.execute=student")
+    until = cfg.teaching.lambda_floor_until
+    if until and (floor <= 0 or until <= cfg.teaching.episodes):
+        raise ExperimentConfigError(
+            f"teaching.lambda_floor_until={until!r} needs teaching.lambda_floor > 0 (got "
+            f"{floor!r}) and an episode after teaching.episodes={cfg.teaching.episodes!r}, where "
+            "the floor has decayed to 0; 0 holds the floor to the end")
     use_tools_value(t.use_tools)
     from ldpd.native import kernel  # the environment's LDPD_SIM_KERNEL, before any work
 

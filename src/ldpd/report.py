@@ -48,6 +48,7 @@ DENSITIES = ("easy", "medium", "hard")
 METHODS = ("maa2c", "mappo", "maacktr", "ldpd")
 #: settings that make a run a variant of its method (default values are not named)
 VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0, "teaching.lambda_floor": 0.0,
+                "teaching.lambda_floor_until": 0,
                 "teaching.episodes": 2000, "teaching.labels": "sync", "teaching.extra_steps": "full",
                 "teaching.update_epochs": 4, "teaching.update_minibatches": 4,
                 "train.update_schedule": "batch", "env.num_envs": 8, "safety.students": False,

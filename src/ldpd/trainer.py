@@ -338,7 +338,8 @@ class Trainer:
         if self.teacher_cfg is None:
             return 0.0
         t = self.cfg.teaching
-        return kl_weight(self.episode, t.lambda0, int(t.episodes), float(t.lambda_floor))
+        return kl_weight(self.episode, t.lambda0, int(t.episodes), float(t.lambda_floor),
+                         int(t.lambda_floor_until))
 
     def teaching_phase(self) -> bool:
         """The first ``teaching.episodes`` (the extra steps'); a ``lambda_floor`` keeps the

@@ -38,9 +38,14 @@ def kl_to_teacher(actor, td: TensorDictBase) -> torch.Tensor | None:
 
 
 def kl_weight(episode: int, lambda0: float, teaching_episodes: int,
-              floor: float = 0.0) -> float:
+              floor: float = 0.0, floor_until: int = 0) -> float:
     """Linear decay from lambda0 at episode 0 to zero at the end of the teaching phase (the
-    paper), never below ``floor`` (``teaching.lambda_floor``, 0 in the paper)."""
+    paper), never below ``floor`` (``teaching.lambda_floor``, 0 in the paper). With
+    ``floor_until`` > ``teaching_episodes`` the floor itself decays linearly from the end of
+    teaching to zero at that episode (0: the floor holds to the end)."""
+    if floor_until > 0:
+        span = floor_until - max(teaching_episodes, 0)
+        floor = float(floor) * min(max((floor_until - episode) / span, 0.0), 1.0)
     if teaching_episodes <= 0 or episode >= teaching_episodes:
         return float(floor)
     return max(float(lambda0) * (1.0 - episode / teaching_episodes), float(floor))

@@ -121,6 +121,9 @@ class TeachingConfig:
     # so the teacher keeps labelling and the students keep lambda_floor x KL to the end. The
     # extra steps stay in the teaching phase; needs execute=student (else the teacher drives).
     lambda_floor: float = 0.0
+    # With lambda_floor: 0 holds the floor to the end; an episode after `episodes` decays it
+    # linearly to 0 there, and the teacher stops labelling from then on.
+    lambda_floor_until: int = 0
     execute: Execute = Execute.teacher  # whose action drives the env while teaching
     # Gradient steps per batch while teaching (epochs x minibatches). The paper's Algorithm 2
     # updates the students inside the time-step loop of the teaching phase; one update per

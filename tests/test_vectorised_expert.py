@@ -378,3 +378,69 @@ def test_teachers_of_a_population_decide_in_one_batch_as_alone():
     other = VectorisedTeacher({"epsilon": 0.2})
     with pytest.raises(ValueError, match="settings differ"):
         decide_groups([alone[0], other], stack_scenes(states[0][:2]), [1, 1])
+
+
+def _same_batch(a, b) -> None:
+    """Two SceneBatches hold the same arrays (NaN where NaN), dtypes included."""
+    assert (a.B, a.N, a.A) == (b.B, b.N, b.A)
+    for k in ("present", "impact", "agent_vehicle", "action_mask", "n_slots", "t", "step",
+              "target_speeds"):
+        x, y = getattr(a, k), getattr(b, k)
+        assert x.dtype == y.dtype and np.array_equal(x, y, equal_nan=True), k
+    assert a.vehicles.keys() == b.vehicles.keys()
+    for k, x in a.vehicles.items():
+        y = b.vehicles[k]
+        assert x.dtype == y.dtype and np.array_equal(x, y), k
+    assert (a.road, a.hv_params, a.dt, a.frames, a.remove_exited) == \
+        (b.road, b.hv_params, b.dt, b.frames, b.remove_exited)
+
+
+@pytest.mark.parametrize("scenario, density, backend, remove_exited", [
+    (1, "hard", "numpy", True), (2, "medium", "numpy", False), (2, "hard", "torch", True)])
+def test_scene_batch_from_the_env_arrays_is_stack_scenes(scenario, density, backend, remove_exited):
+    """The teacher's Scene-free path: ``scene_batch(env, envs)`` from BatchedMergeEnv's arrays
+    is ``stack_scenes(env.scenes(envs))`` field for field, on every step of expert-driven
+    episodes with 20 % random actions (crashed CAVs, vehicles gone past the road's end with
+    remove_exited, resets), for all envs and for a subset in another order; and the decisions
+    from both are the same."""
+    import torch
+    from tensordict import TensorDict
+
+    from ldpd.sim.batched import BatchedMergeEnv
+    from ldpd.vocab import IDLE
+
+    B = 6
+    env = BatchedMergeEnv({"scenario": scenario, "density": density,
+                           "remove_exited": remove_exited}, num_envs=B, seed=5, array_backend=backend)
+    env.reset()
+    teacher = VectorisedTeacher()
+    rng = np.random.default_rng(3)
+    crashed = dead = gone = 0
+
+    def check():
+        nonlocal crashed, dead, gone
+        for envs in (None, [4, 1, 3]):
+            _same_batch(vectorised.scene_batch(env, envs), stack_scenes(env.scenes(envs)))
+        sb = vectorised.scene_batch(env)
+        crashed += int(sb.crashed[sb.present].sum())
+        dead += int(((sb.kind == 0) & sb.present).sum() - (sb.agent_vehicle >= 0).sum())
+        pres = np.asarray(env.st.present).reshape(B, -1)
+        later = np.cumsum(pres[:, ::-1], axis=1)[:, ::-1] > 0
+        gone += int((later & ~pres).sum())  # rows gone before one still there: compacted
+        return sb
+
+    for _ in range(100):  # an episode's length: vehicles reach the road's end
+        d = teacher.decide_arrays(check())
+        act = np.where(d.valid, d.action, IDLE)
+        mask = d.valid[..., None] & np.asarray(env.action_masks(), dtype=bool)
+        pick = rng.random(act.shape) < 0.2
+        act = np.where(pick & d.valid, (rng.random(mask.shape) * mask).argmax(axis=2), act)
+        done = np.asarray(env.step_arrays(np.asarray(act, dtype=np.int64))["done"]).reshape(-1)
+        if done.any():
+            check()  # the last states of episodes, crashed vehicles among them
+            env.reset(TensorDict({"_reset": torch.as_tensor(done).reshape(B, 1)}, batch_size=[B]))
+    assert crashed > 0 and dead > 0 and (gone > 0 or not remove_exited)
+    a, b = VectorisedTeacher(), VectorisedTeacher()
+    da, db = a.decide_arrays(vectorised.scene_batch(env)), b.decide_arrays(env.scenes())
+    for f in FIELDS:
+        assert np.array_equal(getattr(da, f), getattr(db, f)), f

@@ -148,6 +148,45 @@ def bench_population(K: int = 12, scenario: int = 2, density: str = "hard", num_
     return out
 
 
+def bench_scene_batch(scenario: int = 1, density: str = "easy", num_envs: int = 24,
+                      steps: int = 60, quiet: bool = False) -> dict:
+    """The teacher transform's two ways into the vectorised expert, on the same states of one
+    ``BatchedMergeEnv`` (``num_envs``: a 3-run population's 8 envs each): a Scene per env,
+    stacked (``stack_scenes(env.scenes())``, then one ``TeacherDecision`` per env), against
+    ``scene_batch(env)`` from the env's arrays and the ``BatchDecision`` rows (what
+    ``TeacherTransform`` does now). Times the labelling only, not the env's step."""
+    from ldpd.teacher.vectorised import decide_groups, scene_batch, stack_scenes
+
+    env = BatchedMergeEnv({"scenario": scenario, "density": density}, num_envs=num_envs, seed=0)
+    env.reset()
+    old, new = VectorisedTeacher(), VectorisedTeacher()  # the same noise stream each
+    t_old = t_new = 0.0
+    same = True
+    for _ in range(int(steps)):
+        t0 = time.perf_counter()
+        ds = decide_groups([old], stack_scenes(env.scenes()), [num_envs]).decisions()
+        t1 = time.perf_counter()
+        d = decide_groups([new], scene_batch(env), [num_envs]).rows(slice(None))
+        t2 = time.perf_counter()
+        t_old, t_new = t_old + t1 - t0, t_new + t2 - t1
+        same &= all(np.array_equal(a.action, d.action[b]) and np.array_equal(a.probs, d.probs[b])
+                    for b, a in enumerate(ds))
+        res = env.step_arrays(np.where(d.valid, d.action, IDLE).astype(np.int64))
+        done = np.asarray(res["done"]).reshape(-1)
+        if done.any():
+            env.reset(TensorDict({"_reset": torch.as_tensor(done).reshape(-1, 1)},
+                                 batch_size=[num_envs]))
+    episodes = num_envs * steps / 100.0
+    out = {"scenes_s_per_episode": t_old / episodes, "arrays_s_per_episode": t_new / episodes,
+           "ratio": t_old / t_new, "same": bool(same)}
+    if not quiet:
+        print(f"teacher labels, scenario {scenario} {density}, {num_envs} envs, {steps} steps: "
+              f"{1e3 * out['scenes_s_per_episode']:.1f} ms/episode through Scenes, "
+              f"{1e3 * out['arrays_s_per_episode']:.1f} from the env's arrays "
+              f"({out['ratio']:.2f}x; decisions the same: {out['same']})")
+    return out
+
+
 @section("teacher")
 def bench_teacher(args) -> None:
     from ldpd.sim import cframe
@@ -162,5 +201,6 @@ def bench_teacher(args) -> None:
               f"{fast['vectorised_s_per_episode']:.4f} with the C frame "
               f"({slow['vectorised_s_per_episode'] / fast['vectorised_s_per_episode']:.1f}x)")
     bench_vectorised(steps=steps, repeat=1)
+    bench_scene_batch(steps=steps)
     for K in (3, 12):
         bench_population(K, steps=max(20, min(50, args.steps // 30)))

@@ -14,6 +14,14 @@ from .road import RoadSpec
 
 CAV, HV = 0, 1
 
+# A Scene's per-vehicle fields; stacked scenes pad them with ROW_FILL (the rest 0) in ROW_DTYPE
+# (the rest float64): ldpd.teacher.vectorised.stack_scenes, BatchedMergeEnv.scene_arrays.
+VEHICLE_FIELDS = ("vid", "kind", "x", "y", "heading", "speed", "length", "width", "lane",
+                  "target_lane", "target_speed", "speed_index", "crashed", "timer")
+ROW_FILL = {"vid": -1, "kind": HV, "length": 5.0, "width": 2.0, "speed_index": -1}
+ROW_DTYPE = {"vid": np.int64, "kind": np.int8, "lane": np.int64, "target_lane": np.int64,
+             "speed_index": np.int64, "crashed": bool}
+
 
 @dataclass
 class Scene:

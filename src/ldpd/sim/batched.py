@@ -51,7 +51,7 @@ from ldpd.envs.metrics import (ABSENT, ELSEWHERE, ON_CONFLICT_LANE, ON_MERGE_LAN
                                average_speed, episode_metrics, merge_pet_batch)
 from ldpd.envs.reward import agent_rewards, regional_rewards, side_lane
 from ldpd.envs.road import road_spec
-from ldpd.envs.scene import CAV, HV, Scene
+from ldpd.envs.scene import CAV, HV, ROW_DTYPE, ROW_FILL, VEHICLE_FIELDS, Scene
 from ldpd.envs.spawn import draw_episode
 from ldpd.envs.torchrl_env import MergeEnvBase
 from ldpd.vocab import (ACTION, ACTION_MASK, AGENTS, ALIVE, DONE, EPISODE, EPISODE_KEYS,
@@ -617,6 +617,51 @@ class BatchedMergeEnv(BatchedEnvBase):
         """The scenes of envs (None: all, in batch order); rows: each env's vehicles on the
         road, in spawn order."""
         return [self._scene(int(b)) for b in self.env_indices(envs)]
+
+    def scene_arrays(self, envs: Sequence[int] | None = None) -> dict:
+        """What ``scenes(envs)`` holds, as padded numpy arrays at once (no Scene per env):
+        ``vehicles`` (Scene's per-vehicle fields, each [E, N]: every env's rows on the road
+        first, in spawn order, as its Scene lists them; N the most of any env, at least 1),
+        ``present`` [E, N], ``impact`` [E, N, 2] (NaN: none), ``agent_vehicle`` [E, A] (row in
+        the env's own rows, -1: not alive), ``action_mask`` [E, A, 5], ``t`` and ``step`` [E],
+        and what every Scene shares (``road``, ``target_speeds``, ``hv_params``, ``dt``,
+        ``frames``, ``remove_exited``). Padding rows hold ``ROW_FILL`` (as ``stack_scenes``)."""
+        e = self.env_indices(envs)
+        A = self.n_agents
+        st = self.st
+
+        def block(a):
+            return np.asarray(X.to_numpy(a)).reshape(self.B, self.n_per)[e]
+
+        present = block(st.present).astype(bool)
+        order = np.argsort(~present, axis=1, kind="stable")  # rows on the road first, in order
+        cnt = present.sum(axis=1)
+        N = max(1, int(cnt.max()) if cnt.size else 0)
+        idx = order[:, :N]
+        keep = np.arange(N)[None, :] < cnt[:, None]
+        kind = np.take_along_axis(block(st.kind), idx, axis=1)
+        vehicles = {}
+        for k in VEHICLE_FIELDS:
+            v = np.take_along_axis(block(getattr(st, k)), idx, axis=1)
+            if k == "speed_index":  # as Scene: HVs have none
+                v = np.where(kind == CAV, v, -1)
+            elif k == "timer":  # as Scene: CAVs have no MOBIL timer
+                v = np.where(kind == HV, v, 0.0)
+            vehicles[k] = np.where(keep, v, ROW_FILL.get(k, 0)).astype(ROW_DTYPE.get(k, np.float64))
+        has = np.take_along_axis(block(st.has_impact).astype(bool), idx, axis=1) & keep
+        imp = np.asarray(X.to_numpy(st.impact), dtype=np.float64).reshape(self.B, self.n_per, 2)[e]
+        imp = np.take_along_axis(imp, idx[:, :, None], axis=1)
+        local = np.cumsum(present, axis=1) - 1  # an agent's row (slot i = row i) among the env's
+        alive = np.asarray(X.to_numpy(self.alive))[e]
+        nf = np.minimum(np.asarray(X.to_numpy(self.steps))[e] * self.frames, self._tgrid.size - 1)
+        return {"vehicles": vehicles, "present": keep,
+                "impact": np.where(has[:, :, None], imp, np.nan),
+                "agent_vehicle": np.where(alive, local[:, :A], -1).astype(np.int64),
+                "action_mask": np.asarray(X.to_numpy(self.action_masks(e)), dtype=bool),
+                "t": self._tgrid[nf], "step": np.asarray(X.to_numpy(self.steps))[e].astype(np.int64),
+                "road": self.spec_road, "target_speeds": self._ts.copy(),
+                "hv_params": dict(self.cfg["hv_params"]), "dt": float(self.dt),
+                "frames": int(self.frames), "remove_exited": bool(self.cfg["remove_exited"])}
 
     def _scene(self, b: int) -> Scene:
         st = self.st.block(b).numpy()

@@ -49,7 +49,7 @@ from torchrl.envs import Transform
 from ldpd.schema import plain
 from ldpd.teacher.expert import PROVIDER as EXPERT_PROVIDER
 from ldpd.teacher.teacher import Teacher
-from ldpd.teacher.vectorised import VectorisedTeacher, decide_groups, stack_scenes
+from ldpd.teacher.vectorised import BatchDecision, VectorisedTeacher, decide_groups, scene_batch
 from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ALIVE, N_ACTIONS, TEACHER_ACTION, TEACHER_KEYS,
                         TEACHER_TICKET, TEACHER_VALID)
 
@@ -131,20 +131,28 @@ class TeacherTransform(Transform):
             for k, v in self._neutral(()).items():
                 flat[k][idx] = v
         pending = []
+        env = self.parent.base_env
         for g, teacher in enumerate(self.teachers):
             ask = [i for i in envs if self._active[g] and self._group(i) == g]
             if not ask:
                 continue
-            scenes = self.parent.base_env.scenes(ask)  # copies: the env may step on meanwhile
             if self.asynchronous:
-                job = self._submit(teacher, ask, scenes)
+                job = self._submit(teacher, ask, env.scenes(ask))  # copies: the env steps on
                 self._n_envs = n
                 for i in ask:
                     flat["ticket"][i] = job * n + i
             else:
-                pending.append((teacher, ask, scenes))
-        for ask, decisions in _decide_together(pending):
-            for i, d in zip(ask, decisions):
+                pending.append((teacher, ask))
+        for ask, decided in _decide_together(env, pending):
+            if isinstance(decided, BatchDecision):  # arrays: the envs' rows at once
+                rows = torch.as_tensor(ask, dtype=torch.int64)
+                for k, dtype in _COLUMNS.items():
+                    v = torch.from_numpy(getattr(decided, k)).to(dtype)
+                    flat[k][rows, :v.shape[1]] = v
+                for i, text in zip(ask, decided.reasoning):
+                    self._reasoning[i] = list(text)
+                continue
+            for i, d in zip(ask, decided):
                 self._reasoning[i] = list(d.reasoning)
                 _write(flat, i, d)
         self._last = out
@@ -262,6 +270,11 @@ class TeacherTransform(Transform):
         self._job_group.clear()
 
 
+# the teacher columns a BatchDecision fills, with their tensor dtypes
+_COLUMNS = {"action": torch.int64, "probs": torch.float32, "valid": torch.bool,
+            "corrected": torch.bool}
+
+
 def _write(flat: dict, i: int, d) -> None:
     """Row ``i`` of the flat [rows, A, ...] teacher columns from one scene's decision."""
     flat["action"][i] = torch.as_tensor(d.action, dtype=torch.int64)
@@ -270,10 +283,11 @@ def _write(flat: dict, i: int, d) -> None:
     flat["corrected"][i] = torch.as_tensor(d.corrected, dtype=torch.bool)
 
 
-def _decide_together(pending):
-    """``(envs, decisions)`` for each ``(teacher, envs, scenes)`` of a step: the vectorised
-    expert teachers of one setting (a population's runs) in one batch (``decide_groups``),
-    every other teacher on its own."""
+def _decide_together(env, pending):
+    """``(envs, decisions)`` for each ``(teacher, envs)`` of a step: the vectorised expert
+    teachers of one setting (a population's runs) in one batch from the env's arrays
+    (``scene_batch``, ``decide_groups``: a ``BatchDecision`` for those envs), every other
+    teacher on its own from the env's scenes (a list of ``TeacherDecision``)."""
     buckets: list[list] = []
     for item in pending:
         teacher = item[0]
@@ -286,16 +300,16 @@ def _decide_together(pending):
         else:
             buckets.append([item])
     for bucket in buckets:
-        if len(bucket) == 1:
-            teacher, ask, scenes = bucket[0]
-            yield ask, teacher.decide_many(scenes)
+        if not isinstance(bucket[0][0], VectorisedTeacher):
+            teacher, ask = bucket[0]
+            yield ask, teacher.decide_many(env.scenes(ask))
             continue
-        sizes = [len(scenes) for _, _, scenes in bucket]
-        sb = stack_scenes([sc for _, _, scenes in bucket for sc in scenes])
-        decisions = decide_groups([t for t, _, _ in bucket], sb, sizes).decisions()
+        sizes = [len(ask) for _, ask in bucket]
+        sb = scene_batch(env, [i for _, ask in bucket for i in ask])
+        decided = decide_groups([t for t, _ in bucket], sb, sizes)
         start = 0
-        for (_, ask, _), size in zip(bucket, sizes):
-            yield ask, decisions[start:start + size]
+        for (_, ask), size in zip(bucket, sizes):
+            yield ask, decided.rows(slice(start, start + size))
             start += size
 
 

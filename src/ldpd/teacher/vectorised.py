@@ -7,7 +7,8 @@ then the Safety Checker, then :func:`ldpd.teacher.teacher.teacher_probs`. This m
 same decision for B envs and all their CAVs at once from padded arrays [B, N] / [B, A]:
 
 * :func:`stack_scenes` turns a list of :class:`~ldpd.envs.scene.Scene` (``MergeEnv.scene()`` or
-  ``BatchedMergeEnv.scenes()``) into a :class:`SceneBatch` (one pass over the scenes);
+  ``BatchedMergeEnv.scenes()``) into a :class:`SceneBatch` (one pass over the scenes), and
+  :func:`scene_batch` builds the same from a ``BatchedMergeEnv``'s arrays without the Scenes;
 * :func:`expert_proposals` is the enhancer quantities the rule reads (front / rear and the left
   lane's leader / follower in the chains, headways, TTCPs, danger levels, passing order, the
   ``conflict_resolution`` constraint) and ``expert_decide`` itself, as [B, A, N] / [B, A] array
@@ -48,7 +49,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from ldpd import native
-from ldpd.envs.scene import CAV, HV, Scene
+from ldpd.envs.scene import CAV, HV, ROW_DTYPE, ROW_FILL, VEHICLE_FIELDS, Scene
 from ldpd.sim import physics as P
 from ldpd.teacher.enhancer import ACTIONS, EnhancerConfig, geometry
 from ldpd.teacher.expert import ExpertConfig
@@ -62,6 +63,7 @@ from ldpd.vocab import FASTER, IDLE, LANE_LEFT, LANE_RIGHT, N_ACTIONS, SLOWER
 __all__ = [
     "SceneBatch",
     "stack_scenes",
+    "scene_batch",
     "pyround",
     "ExpertArrays",
     "expert_proposals",
@@ -229,11 +231,6 @@ class SceneBatch:
             t=0.0, step=0, remove_exited=remove_exited, nb=B)
 
 
-VEHICLE_FIELDS = ("vid", "kind", "x", "y", "heading", "speed", "length", "width", "lane",
-                  "target_lane", "target_speed", "speed_index", "crashed", "timer")
-_PAD = {"vid": -1, "kind": HV, "length": 5.0, "width": 2.0, "speed_index": -1}
-_DT = {"vid": np.int64, "kind": np.int8, "lane": np.int64, "target_lane": np.int64,
-       "speed_index": np.int64, "crashed": bool}
 
 
 def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
@@ -252,7 +249,7 @@ def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
     B = len(scenes)
     N = max(1, max(s.n for s in scenes))
     A = max(int(s.agent_vehicle.shape[0]) for s in scenes)
-    out = {k: np.full((B, N), _PAD.get(k, 0), dtype=_DT.get(k, np.float64))
+    out = {k: np.full((B, N), ROW_FILL.get(k, 0), dtype=ROW_DTYPE.get(k, np.float64))
            for k in VEHICLE_FIELDS}
     present = np.zeros((B, N), dtype=bool)
     impact = np.full((B, N, 2), np.nan)
@@ -278,6 +275,21 @@ def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
                       hv_params=dict(s0.hv_params), dt=float(s0.dt), frames=int(s0.frames),
                       remove_exited=bool(s0.remove_exited),
                       t=t, step=step, scenes=scenes, vehicles=out)
+
+
+def scene_batch(env, envs: Sequence[int] | None = None) -> SceneBatch:
+    """``stack_scenes(env.scenes(envs))``, from the env's arrays at once where it has them
+    (``BatchedMergeEnv.scene_arrays``: no Scene per env, the same arrays); any other env
+    (highway-env's, the workers') through its scenes."""
+    arrays = getattr(env, "scene_arrays", None)
+    if arrays is None:
+        return stack_scenes(env.scenes(envs))
+    d = arrays(envs)
+    E, A = d["agent_vehicle"].shape
+    if E == 0:
+        raise ValueError("scene_batch: no envs")
+    return SceneBatch(B=E, N=int(d["present"].shape[1]), A=A, n_slots=np.full(E, A, dtype=np.int64),
+                      **d)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -907,6 +919,13 @@ class BatchDecision:
     reasoning: list = field(default_factory=list)  # B lists of A strings
     expert: ExpertArrays | None = None
     safety: BatchSafetyResult | None = None
+
+    def rows(self, envs: slice) -> "BatchDecision":
+        """The decision of the envs ``envs`` (a slice of this batch's), as arrays."""
+        r = self.reasoning
+        return replace(self, **{k: getattr(self, k)[envs] for k in
+                                ("action", "probs", "valid", "corrected", "fallback", "proposed",
+                                 "n_slots")}, reasoning=r[envs] if r else r, expert=None, safety=None)
 
     def decisions(self) -> list[TeacherDecision]:
         out = []

@@ -1,9 +1,26 @@
-"""The update schedule of the one training loop (train.update_schedule)."""
+"""The update schedule of the one training loop (train.update_schedule, the teaching schedule)."""
 
 import pytest
 
 from ldpd.config import compose_config
 from ldpd.trainer import Trainer
+from ldpd.vocab import TEACHER_VALID
+
+
+def updates_seen(run_dir, overrides, what):
+    """Train a smoke run with ``overrides``, and return ``what(batch, kl_weight, steps)`` of
+    every call to the students' update, in order."""
+    t = Trainer(compose_config(["experiment=smoke", "train.progress=none", *overrides]), run_dir)
+    seen = []
+    update = t.algo.update
+
+    def spy(batch, kl_weight=0.0, **steps):
+        seen.append(what(batch, kl_weight, steps))
+        return update(batch, kl_weight=kl_weight, **steps)
+
+    t.algo.update = spy
+    t.train()
+    return seen
 
 
 @pytest.mark.parametrize("schedule, shapes", [("episode", [(1, 50)] * 3), ("batch", [(3, 50)])])
@@ -11,18 +28,9 @@ def test_update_schedule_one_update_per_episode_at_any_num_envs(tmp_path, schedu
     """The paper's A2C updates once per 100-step episode: with env.num_envs=3 a batch of 3 x 50
     steps makes three updates, one on each env's steps (train.update_schedule=episode); batch,
     the default, makes one."""
-    cfg = compose_config(["experiment=smoke", "env.num_envs=3", "train.progress=none",
-                          "train.episodes=1", f"train.update_schedule={schedule}"])
-    t = Trainer(cfg, tmp_path / schedule)
-    seen = []
-    update = t.algo.update
-
-    def spy(batch, **kw):
-        seen.append(tuple(batch.shape))
-        return update(batch, **kw)
-
-    t.algo.update = spy
-    t.train()
+    seen = updates_seen(tmp_path / schedule, ["env.num_envs=3", "train.episodes=1",
+                                              f"train.update_schedule={schedule}"],
+                        lambda batch, w, steps: tuple(batch.shape))
     assert seen[:len(shapes)] == shapes and len(seen) % len(shapes) == 0
 
 
@@ -30,20 +38,10 @@ def test_lambda_floor_keeps_the_kl_term_not_the_extra_steps(tmp_path):
     """teaching.lambda_floor=0.5: the batches of the teaching phase get the teaching steps
     (4 x 4, KL-only beyond the algorithm's 1 x 1) and lambda from 10 down; every batch after it
     gets lambda 0.5 and the algorithm's own steps."""
-    cfg = compose_config(["experiment=smoke", "algo=ldpd", "env.num_envs=2", "train.progress=none",
-                          "+env.overrides.duration=8", "teaching.episodes=3", "train.episodes=8",
-                          "teaching.execute=student", "teaching.extra_steps=kl",
-                          "teaching.lambda_floor=0.5"])
-    t = Trainer(cfg, tmp_path / "floor")
-    seen = []
-    update = t.algo.update
-
-    def spy(batch, kl_weight=0.0, **steps):
-        seen.append((kl_weight, steps))
-        return update(batch, kl_weight=kl_weight, **steps)
-
-    t.algo.update = spy
-    t.train()
+    seen = updates_seen(tmp_path / "floor", [
+        "algo=ldpd", "env.num_envs=2", "+env.overrides.duration=8", "teaching.episodes=3",
+        "train.episodes=8", "teaching.execute=student", "teaching.extra_steps=kl",
+        "teaching.lambda_floor=0.5"], lambda batch, w, steps: (w, steps))
     taught = [s for w, s in seen if w > 0.5]
     after = [(w, s) for w, s in seen if w <= 0.5]
     assert taught and after and seen[0][0] == 10.0
@@ -55,25 +53,13 @@ def test_lambda_floor_until_decays_the_floor_and_then_turns_the_teacher_off(tmp_
     """teaching.lambda_floor=0.5 teaching.lambda_floor_until=6 with 2 envs a batch (the first
     batches start at episodes 0, 2, 4, 6): lambda 10 while taught, the floor 0.5 at episode 2,
     half of it at 4 (half way from 2 to 6), then 0 and no new teacher labels in the batches."""
-    from ldpd.vocab import TEACHER_VALID
-
-    cfg = compose_config(["experiment=smoke", "algo=ldpd", "env.num_envs=2", "train.progress=none",
-                          "+env.overrides.duration=8", "teaching.episodes=2", "train.episodes=10",
-                          "teaching.execute=student", "teaching.lambda_floor=0.5",
-                          "teaching.lambda_floor_until=6"])
-    t = Trainer(cfg, tmp_path / "until")
-    seen = []
-    update = t.algo.update
-
-    def spy(batch, kl_weight=0.0, **steps):
-        # the first step of a batch is the previous one's last observation, labelled before
-        # the switch; from the second on, labels are this batch's
-        labelled = bool(batch.get(TEACHER_VALID)[:, 1:].any())
-        seen.append((kl_weight, labelled))
-        return update(batch, kl_weight=kl_weight, **steps)
-
-    t.algo.update = spy
-    t.train()
+    # the first step of a batch is the previous one's last observation, labelled before the
+    # switch; from the second on, labels are this batch's
+    seen = updates_seen(tmp_path / "until", [
+        "algo=ldpd", "env.num_envs=2", "+env.overrides.duration=8", "teaching.episodes=2",
+        "train.episodes=10", "teaching.execute=student", "teaching.lambda_floor=0.5",
+        "teaching.lambda_floor_until=6"],
+        lambda batch, w, steps: (w, bool(batch.get(TEACHER_VALID)[:, 1:].any())))
     assert [w for w, _ in seen[:4]] == pytest.approx([10.0, 0.5, 0.25, 0.0])
     assert [labelled for _, labelled in seen[:3]] == [True, True, True]
     assert all(w == 0.0 and not labelled for w, labelled in seen[3:])

@@ -9,8 +9,12 @@ row of its own in ldpd.report.
   episode, whose CAVs drive on past the road's end): today's defaults (sampled actions) with that
   setting: writes eval_again_<key>_<value>.json and prints the run's sampled evaluation (its
   eval.json or eval_sampled.json, made first where missing) next to these.
+- ``--held-out N`` (how much of a final figure is its 30 seeds' luck): the same evaluation as
+  eval.json on N other seeds (200 000, 200 020, ..., used by no training, interval or final
+  evaluation, nor by ldpd.imitation's teacher episodes): writes eval_heldout_N.json and prints
+  it next to the run's eval.json.
 
-Usage: python3 experiments/eval_again.py [--set KEY=VALUE] RUN_DIR...  (from the repository
+Usage: python3 experiments/eval_again.py [--set KEY=VALUE | --held-out N] RUN_DIR...  (from the repository
 root; reruns skip the runs that have been evaluated again)"""
 import argparse
 import json
@@ -25,6 +29,9 @@ import yaml
 
 ENV = {**os.environ, "LITELLM_LOCAL_MODEL_COST_MAP": "True", "MPLBACKEND": "Agg",
        "SDL_AUDIODRIVER": "dummy", "WANDB_MODE": "disabled", "OMP_NUM_THREADS": "1"}
+
+
+HELD_OUT = 200_000  # the first held-out seed (--held-out): above every other evaluation's
 
 
 def argmax_run(run: Path) -> bool:
@@ -55,8 +62,12 @@ def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--set", dest="setting", metavar="KEY=VALUE",
                     help="one ldpd.evaluate override, e.g. env.remove_exited=false")
+    ap.add_argument("--held-out", type=int, metavar="N",
+                    help="the run's own evaluation on N seeds no other evaluation uses")
     ap.add_argument("runs", nargs="+", type=Path)
     a = ap.parse_args(argv)
+    if a.held_out is not None and (a.held_out < 1 or a.setting is not None):
+        ap.error(f"--held-out {a.held_out}: a positive number of seeds, without --set")
     if a.setting is not None and not re.fullmatch(r"[A-Za-z_][\w.]*=[\w.\-]+", a.setting):
         ap.error(f"--set {a.setting!r}: expected KEY=VALUE, e.g. env.remove_exited=false")
     groups: dict[str, list] = {}
@@ -64,6 +75,11 @@ def main(argv: list[str] | None = None) -> None:
         name = r.name.rsplit("_seed", 1)[0]
         own = json.loads((r / "eval.json").read_text())
         was_argmax = argmax_run(r)
+        if a.held_out is not None:
+            seeds = ",".join(str(HELD_OUT + 20 * k) for k in range(a.held_out))
+            groups.setdefault(name, []).append(
+                (own, again(r, r / f"eval_heldout_{a.held_out}.json", [f"eval.seeds=[{seeds}]"])))
+            continue
         if a.setting is not None:
             key, value = a.setting.split("=", 1)
             out = r / f"eval_again_{key.split('.')[-1]}_{value.lower()}.json"
@@ -76,6 +92,8 @@ def main(argv: list[str] | None = None) -> None:
                       [f"eval.deterministic={str(flip).lower()}"])
         groups.setdefault(name, []).append((own, other) if was_argmax else (other, own))
     left, right = ("sampled", a.setting) if a.setting else ("argmax", "sampled")
+    if a.held_out is not None:
+        left, right = "the 30 final seeds", f"{a.held_out} held-out seeds"
     print(f"| runs | {left}: reward, per seed | {right}: reward, per seed | "
           f"success ({left} / {right}) | m/s ({left} / {right}) |")
     print("|---|---|---|---|---|")

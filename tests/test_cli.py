@@ -156,6 +156,7 @@ def test_sweep_two_seeds(tmp_path, launcher):
     ("+env.overrides.lane_widht=3", ["lane_widht", "lane_width"], 2),
     ("env.workers=2 env.backend=highway", ["env.workers=2", "env.backend=batched"], 2),
     ("env.workers=0", ["env.workers=0", "> 0"], 2),
+    ("eval.interval_seeds=random", ["eval.interval_seeds='random'", "fixed, rotating"], 2),
     ("algo=ldpd teaching.lambda_floor=20", ["teaching.lambda_floor=20", "teaching.lambda0=10"], 2),
     ("algo=ldpd teaching.lambda_floor=1", ["teaching.lambda_floor=1", "teaching.execute=student"], 2),
     ("algo=ldpd teaching.execute=student teaching.lambda_floor_until=5000",

@@ -63,3 +63,27 @@ def test_lambda_floor_until_decays_the_floor_and_then_turns_the_teacher_off(tmp_
     assert [w for w, _ in seen[:4]] == pytest.approx([10.0, 0.5, 0.25, 0.0])
     assert [labelled for _, labelled in seen[:3]] == [True, True, True]
     assert all(w == 0.0 and not labelled for w, labelled in seen[3:])
+
+
+@pytest.mark.parametrize("mode", ["fixed", "rotating"])
+def test_interval_evaluation_seeds_fixed_or_rotating(tmp_path, mode):
+    """eval.interval_seeds: fixed (the default, the lineage's test seeds) evaluates every point
+    on the same train.eval_episodes seeds, 100 000 and 100 001; rotating gives point k (its
+    episode // train.eval_every) the seeds 100 000 + 2k and 100 001 + 2k."""
+    cfg = compose_config(["experiment=smoke", "train.progress=none", "train.eval_episodes=2",
+                          f"eval.interval_seeds={mode}"])
+    t = Trainer(cfg, tmp_path / mode)
+    points = []
+    evaluate = t.evaluate
+
+    def spy(seeds, phase):
+        if phase == "eval":
+            points.append((t.episode // 3, list(seeds)))
+        return evaluate(seeds, phase)
+
+    t.evaluate = spy
+    t.train()
+    assert len(points) >= 3 and [k for k, _ in points] == sorted({k for k, _ in points})
+    for k, seeds in points:
+        first = 100_000 + (2 * k if mode == "rotating" else 0)
+        assert seeds == [first, first + 1]

@@ -106,6 +106,11 @@ class EvalConfig:
     # other 2 (LDPD s1 easy and hard). true: argmax actions (every run before this default).
     deterministic: bool = False
     interval_seed_offset: int = 100000  # evaluation during training uses other seeds
+    # fixed: the same train.eval_episodes seeds at every point (the lineage's test_seeds);
+    # rotating: new ones at each point (offset + eval_episodes x point), so that a window of
+    # points averages many episodes, not the same few (the fixed ones rank late policies
+    # differently from 300 held-out seeds, results/heldout.md)
+    interval_seeds: str = "fixed"
     backend: Optional[str] = None  # highway | batched; None: the run's env.backend
 
 
@@ -170,6 +175,9 @@ def _positive(cfg: Any, path: str, allow_zero: bool = False) -> None:
         raise ExperimentConfigError(f"{path}={v!r}: must be {'>= 0' if allow_zero else '> 0'}")
 
 
+INTERVAL_SEEDS = ("fixed", "rotating")
+
+
 def _choice(path: str, value: Any, allowed) -> None:
     if value not in allowed:
         raise ExperimentConfigError(
@@ -225,6 +233,7 @@ def check(cfg: Any) -> None:
     _choice("teacher.kind", t.kind, list(TeacherKind))
     _choice("teacher.cache_mode", t.cache_mode, list(CacheMode))
     _choice("teaching.execute", cfg.teaching.execute, list(Execute))
+    _choice("eval.interval_seeds", cfg.eval.interval_seeds, INTERVAL_SEEDS)
     _choice("teaching.labels", cfg.teaching.labels, LABELS)
     _choice("teaching.extra_steps", cfg.teaching.extra_steps, EXTRA_STEPS)
     if cfg.teaching.labels == "async" and cfg.teaching.execute != Execute.student:

@@ -55,7 +55,8 @@ VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0, "teachi
                 "teacher.model": "ldpd_expert/v1", "teacher.query": "every",
                 "teacher.expert.cruise_speed": 25.0, "teacher.expert.time_gap": 1.0,
                 "env.speed_limit": 30.0, "env.remove_exited": False, "algo.reward_type": "local",
-                "algo.action_masking": True, "eval.deterministic": False}
+                "algo.action_masking": True, "eval.deterministic": False,
+                "eval.interval_seeds": "fixed"}
 
 # ---------------------------------------------------------------------- the paper's numbers
 # Table I: success rate (%) by scenario, model, density

@@ -469,9 +469,13 @@ class Trainer:
         return result
 
     def eval_seeds(self) -> list[int]:
-        """The episodes of an evaluation point during training (not the final 30 seeds)."""
-        base = int(self.cfg.eval.interval_seed_offset)
-        return [base + i for i in range(int(self.cfg.train.eval_episodes))]
+        """The episodes of an evaluation point during training (not the final 30 seeds): the
+        same ones at every point, or (``eval.interval_seeds=rotating``) the point's own, by
+        its place in the schedule (resumes give the same)."""
+        base, n = int(self.cfg.eval.interval_seed_offset), int(self.cfg.train.eval_episodes)
+        if self.cfg.eval.interval_seeds == "rotating":
+            base += n * (self.episode // int(self.cfg.train.eval_every))
+        return [base + i for i in range(n)]
 
     def _eval_point(self, logs: dict, sps: float, progress: Progress,
                     summary: dict | None = None) -> None:

@@ -87,3 +87,24 @@ def test_interval_evaluation_seeds_fixed_or_rotating(tmp_path, mode):
     for k, seeds in points:
         first = 100_000 + (2 * k if mode == "rotating" else 0)
         assert seeds == [first, first + 1]
+
+
+def test_rotating_interval_seeds_leave_training_and_the_final_evaluation_alone(tmp_path):
+    """Only the interval points' episodes change with eval.interval_seeds=rotating: every
+    training column of metrics.csv and the final eval.json are those of the fixed run."""
+    import csv
+    import json
+
+    rows, finals = {}, {}
+    for mode in ("fixed", "rotating"):
+        cfg = compose_config(["experiment=smoke", "algo=ldpd", "train.progress=none",
+                              "train.episodes=9", f"eval.interval_seeds={mode}"])
+        Trainer(cfg, tmp_path / mode).train()
+        rows[mode] = list(csv.DictReader(open(tmp_path / mode / "metrics.csv")))
+        finals[mode] = json.loads((tmp_path / mode / "eval.json").read_text())
+    losses = [k for k in rows["fixed"][0] if k.startswith("loss") or k in ("episode", "kl_weight")]
+    assert len(losses) >= 4
+    for k in losses:
+        assert [r[k] for r in rows["fixed"]] == [r[k] for r in rows["rotating"]], k
+    assert [r["eval_reward"] for r in rows["fixed"]] != [r["eval_reward"] for r in rows["rotating"]]
+    assert finals["fixed"] == finals["rotating"]

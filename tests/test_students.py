@@ -212,6 +212,8 @@ def test_lambda_floor_until_decays_the_floor_to_zero():
     assert kl_weight(9000, 10.0, 2000, 1.0, floor_until=10000) == pytest.approx(0.125)
     assert kl_weight(10000, 10.0, 2000, 1.0, floor_until=10000) == 0.0
     assert kl_weight(19999, 10.0, 2000, 1.0, floor_until=10000) == 0.0
+    with pytest.raises(ValueError, match="floor_until=2000"):
+        kl_weight(100, 10.0, 2000, 1.0, floor_until=2000)  # no span after teaching to decay over
 
 
 # ------------------------------------------------------------------ diagnostics (CleanRL's)

@@ -45,6 +45,9 @@ def kl_weight(episode: int, lambda0: float, teaching_episodes: int,
     teaching to zero at that episode (0: the floor holds to the end)."""
     if floor_until > 0:
         span = floor_until - max(teaching_episodes, 0)
+        if span <= 0:
+            raise ValueError(f"floor_until={floor_until}: must come after the teaching phase "
+                             f"({teaching_episodes} episodes)")
         floor = float(floor) * min(max((floor_until - episode) / span, 0.0), 1.0)
     if teaching_episodes <= 0 or episode >= teaching_episodes:
         return float(floor)

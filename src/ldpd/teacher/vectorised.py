@@ -231,8 +231,6 @@ class SceneBatch:
             t=0.0, step=0, remove_exited=remove_exited, nb=B)
 
 
-
-
 def stack_scenes(scenes: Sequence[Scene]) -> SceneBatch:
     """Padded arrays of ``scenes`` (one pass over them; N = the largest scene, A = the most slots)."""
     scenes = list(scenes)

@@ -403,21 +403,11 @@ def test_scene_batch_from_the_env_arrays_is_stack_scenes(scenario, density, back
     episodes with 20 % random actions (crashed CAVs, vehicles gone past the road's end with
     remove_exited, resets), for all envs and for a subset in another order; and the decisions
     from both are the same."""
-    import torch
-    from tensordict import TensorDict
-
-    from ldpd.sim.batched import BatchedMergeEnv
-    from ldpd.vocab import IDLE
-
     B = 6
-    env = BatchedMergeEnv({"scenario": scenario, "density": density,
-                           "remove_exited": remove_exited}, num_envs=B, seed=5, array_backend=backend)
-    env.reset()
-    teacher = VectorisedTeacher()
-    rng = np.random.default_rng(3)
     crashed = dead = gone = 0
+    last = {}
 
-    def check():
+    def check(env):
         nonlocal crashed, dead, gone
         for envs in (None, [4, 1, 3]):
             _same_batch(vectorised.scene_batch(env, envs), stack_scenes(env.scenes(envs)))
@@ -427,18 +417,13 @@ def test_scene_batch_from_the_env_arrays_is_stack_scenes(scenario, density, back
         pres = np.asarray(env.st.present).reshape(B, -1)
         later = np.cumsum(pres[:, ::-1], axis=1)[:, ::-1] > 0
         gone += int((later & ~pres).sum())  # rows gone before one still there: compacted
-        return sb
+        last["env"] = env
 
-    for _ in range(100):  # an episode's length: vehicles reach the road's end
-        d = teacher.decide_arrays(check())
-        act = np.where(d.valid, d.action, IDLE)
-        mask = d.valid[..., None] & np.asarray(env.action_masks(), dtype=bool)
-        pick = rng.random(act.shape) < 0.2
-        act = np.where(pick & d.valid, (rng.random(mask.shape) * mask).argmax(axis=2), act)
-        done = np.asarray(env.step_arrays(np.asarray(act, dtype=np.int64))["done"]).reshape(-1)
-        if done.any():
-            check()  # the last states of episodes, crashed vehicles among them
-            env.reset(TensorDict({"_reset": torch.as_tensor(done).reshape(B, 1)}, batch_size=[B]))
+    # an episode's length (vehicles reach the road's end); the last states of finished
+    # episodes too, crashed vehicles among them
+    drive_states(scenario, density, B, 100, seed=5, explore=0.2, array_backend=backend,
+                 env_config={"remove_exited": remove_exited}, visit=check)
+    env = last["env"]
     assert crashed > 0 and dead > 0 and (gone > 0 or not remove_exited)
     a, b = VectorisedTeacher(), VectorisedTeacher()
     da, db = a.decide_arrays(vectorised.scene_batch(env)), b.decide_arrays(env.scenes())

@@ -23,18 +23,23 @@ from . import section
 
 def drive_states(scenario: int = 2, density: str = "hard", num_envs: int = 8, steps: int = 100,
                  seed: int = 0, explore: float = 0.0, teacher: VectorisedTeacher | None = None,
-                 env_config: dict | None = None) -> list[list[Scene]]:
+                 env_config: dict | None = None, array_backend: str = "auto",
+                 visit=None) -> list[list[Scene]]:
     """Scenes of a ``BatchedMergeEnv`` driven by the vectorised expert teacher (its final
     actions; with probability ``explore`` per CAV and step a random valid action instead),
-    ``steps`` decision steps, finished episodes reset. Returns one list of B scenes per step."""
+    ``steps`` decision steps, finished episodes reset. Returns one list of B scenes per step.
+    ``visit(env)``, if given, sees the env at every state: each step's, and the last states of
+    finished episodes before their reset."""
     env = BatchedMergeEnv({"scenario": scenario, "density": density, **(env_config or {})},
-                          num_envs=num_envs, seed=seed)
+                          num_envs=num_envs, seed=seed, array_backend=array_backend)
     env.reset()
     teacher = teacher or VectorisedTeacher()
     rng = np.random.default_rng(seed + 7919)
     out = []
     B = num_envs
     for _ in range(int(steps)):
+        if visit is not None:
+            visit(env)
         scenes = env.scenes(range(B))
         out.append(scenes)
         d = teacher.decide_arrays(scenes)
@@ -47,6 +52,8 @@ def drive_states(scenario: int = 2, density: str = "hard", num_envs: int = 8, st
         res = env.step_arrays(np.asarray(act[:, :env.n_agents], dtype=np.int64))
         done = np.asarray(res["done"]).reshape(-1)
         if done.any():
+            if visit is not None:
+                visit(env)
             env.reset(TensorDict({"_reset": torch.as_tensor(done).reshape(B, 1)}, batch_size=[B]))
     return out
 
@@ -157,25 +164,22 @@ def bench_scene_batch(scenario: int = 1, density: str = "easy", num_envs: int = 
     ``TeacherTransform`` does now). Times the labelling only, not the env's step."""
     from ldpd.teacher.vectorised import decide_groups, scene_batch, stack_scenes
 
-    env = BatchedMergeEnv({"scenario": scenario, "density": density}, num_envs=num_envs, seed=0)
-    env.reset()
     old, new = VectorisedTeacher(), VectorisedTeacher()  # the same noise stream each
-    t_old = t_new = 0.0
-    same = True
-    for _ in range(int(steps)):
+    t = {"old": 0.0, "new": 0.0}
+    same = []
+
+    def visit(env):
         t0 = time.perf_counter()
         ds = decide_groups([old], stack_scenes(env.scenes()), [num_envs]).decisions()
         t1 = time.perf_counter()
         d = decide_groups([new], scene_batch(env), [num_envs]).rows(slice(None))
         t2 = time.perf_counter()
-        t_old, t_new = t_old + t1 - t0, t_new + t2 - t1
-        same &= all(np.array_equal(a.action, d.action[b]) and np.array_equal(a.probs, d.probs[b])
-                    for b, a in enumerate(ds))
-        res = env.step_arrays(np.where(d.valid, d.action, IDLE).astype(np.int64))
-        done = np.asarray(res["done"]).reshape(-1)
-        if done.any():
-            env.reset(TensorDict({"_reset": torch.as_tensor(done).reshape(-1, 1)},
-                                 batch_size=[num_envs]))
+        t["old"], t["new"] = t["old"] + t1 - t0, t["new"] + t2 - t1
+        same.append(all(np.array_equal(a.action, d.action[b]) and np.array_equal(a.probs, d.probs[b])
+                        for b, a in enumerate(ds)))
+
+    drive_states(scenario, density, num_envs, steps, visit=visit)
+    t_old, t_new, same = t["old"], t["new"], all(same)
     episodes = num_envs * steps / 100.0
     out = {"scenes_s_per_episode": t_old / episodes, "arrays_s_per_episode": t_new / episodes,
            "ratio": t_old / t_new, "same": bool(same)}

@@ -653,12 +653,13 @@ class BatchedMergeEnv(BatchedEnvBase):
         imp = np.take_along_axis(imp, idx[:, :, None], axis=1)
         local = np.cumsum(present, axis=1) - 1  # an agent's row (slot i = row i) among the env's
         alive = np.asarray(X.to_numpy(self.alive))[e]
-        nf = np.minimum(np.asarray(X.to_numpy(self.steps))[e] * self.frames, self._tgrid.size - 1)
+        steps = np.asarray(X.to_numpy(self.steps))[e].astype(np.int64)
+        nf = np.minimum(steps * self.frames, self._tgrid.size - 1)
         return {"vehicles": vehicles, "present": keep,
                 "impact": np.where(has[:, :, None], imp, np.nan),
                 "agent_vehicle": np.where(alive, local[:, :A], -1).astype(np.int64),
                 "action_mask": np.asarray(X.to_numpy(self.action_masks(e)), dtype=bool),
-                "t": self._tgrid[nf], "step": np.asarray(X.to_numpy(self.steps))[e].astype(np.int64),
+                "t": self._tgrid[nf], "step": steps,
                 "road": self.spec_road, "target_speeds": self._ts.copy(),
                 "hv_params": dict(self.cfg["hv_params"]), "dt": float(self.dt),
                 "frames": int(self.frames), "remove_exited": bool(self.cfg["remove_exited"])}

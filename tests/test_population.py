@@ -54,7 +54,10 @@ def _same_run(a: Path, b: Path) -> None:
 POPULATIONS = {"plain": [("maa2c", 0, []), ("mappo", 2000, ["algo.reward_type=global"]),
                          ("maacktr", 0, ["algo.reward_type=regional"])],
                "ldpd": [("ldpd", 0, ["teaching.episodes=2"]),
-                        ("ldpd", 2021, ["teaching.execute=student"])]}
+                        ("ldpd", 2021, ["teaching.execute=student"])],
+               # a population of one (a sweep's lone run of its env, or the one run a resume
+               # left): its policy too must act in the run's streams, not the process's
+               "one": [("maa2c", 0, [])]}
 
 
 @pytest.mark.parametrize("population", list(POPULATIONS))

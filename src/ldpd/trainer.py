@@ -752,7 +752,9 @@ def train_together(trainers: list[Trainer]) -> list[dict]:
     if lead.device.type != "cpu":  # students on the GPU, the env wherever its backend runs
         devices = {"policy_device": lead.device, "env_device": lead.env.device,
                    "storing_device": lead.device}
-    policy = lead._policy() if K == 1 else PopulationPolicy(trainers, n_envs)
+    # a run of a population (own streams) acts in them even alone in it: the collector calls
+    # its policy outside any run's streams, so a bare policy would draw from the process's
+    policy = lead._policy() if lead.rng is None else PopulationPolicy(trainers, n_envs)
     collector = Collector(lead.env, policy,
                           frames_per_batch=K * n_envs * int(cfg.train.steps_per_batch),
                           total_frames=-1, auto_register_policy_transforms=False, **devices)

@@ -214,6 +214,20 @@ def test_evaluate_takes_the_checkpoints_observation(tmp_path):
     assert "(5, 7)" in bad.stderr and "env.overrides.obs_target_speed=True" in bad.stderr
 
 
+def test_evaluate_counts_a_key_set_under_an_observation_key_as_set():
+    """ldpd.evaluate keeps a checkpoint's observation key unless the command sets it, also
+    through a sub-key (obs_scale.v), so the checkpoint's value never replaces it silently."""
+    from ldpd.evaluate import _overridden
+
+    scale = ("env.overrides.obs_scale",)
+    assert _overridden(scale, ["env.overrides.obs_scale.v=40"])
+    assert _overridden(scale, ["+env.overrides.obs_scale={x:100}"])
+    assert _overridden(scale, ["~env.overrides.obs_scale"])
+    assert not _overridden(scale, ["env.overrides.obs_scale_extra=1", "density=hard"])
+    assert not _overridden(scale, ["env.overrides.obs_clip=false"])
+    assert _overridden(("density",), ["density=hard"]) and not _overridden(("density",), [])
+
+
 def test_wandb_offline_logger(tmp_path):
     run_dir = tmp_path / "wb"
     r = cli("ldpd.run", "experiment=smoke", "train.episodes=3", "logger=wandb", SHORT,

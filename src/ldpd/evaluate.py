@@ -45,10 +45,12 @@ log = logging.getLogger("ldpd")
 DRIVERS = ("expert", "llm", "dilu", "random")
 
 
-def _overridden(keys: tuple[str, ...]) -> bool:
-    """Whether the command line sets one of ``keys`` or a key under one (``env.overrides.
-    obs_scale.v=40`` sets ``env.overrides.obs_scale``)."""
-    paths = [o.split("=", 1)[0].lstrip("+~") for o in HydraConfig.get().overrides.task]
+def _overridden(keys: tuple[str, ...], overrides: list[str] | None = None) -> bool:
+    """Whether the command line (``overrides``, default Hydra's) sets one of ``keys`` or a key
+    under one (``env.overrides.obs_scale.v=40`` sets ``env.overrides.obs_scale``)."""
+    if overrides is None:
+        overrides = list(HydraConfig.get().overrides.task)
+    paths = [o.split("=", 1)[0].lstrip("+~") for o in overrides]
     return any(p == k or p.startswith(k + ".") for p in paths for k in keys)
 
 

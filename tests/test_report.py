@@ -42,7 +42,11 @@ def test_mean_and_95_interval_over_seeds():
 
 def test_report_tables_cells_next_to_the_paper(tmp_path):
     for s, r in ((0, 10.0), (2000, 20.0), (2021, 30.0)):
-        _run(tmp_path / "runs", f"maa2c_{s}", "maa2c", s, r, 0.9)
+        d = _run(tmp_path / "runs", f"maa2c_{s}", "maa2c", s, r, 0.9)
+        # its final checkpoint on held-out seeds (experiments/eval_again.py --held-out N):
+        # the most seeds count
+        (d / "eval_heldout_300.json").write_text(json.dumps({"reward": r + 2, "seed": s}))
+        (d / "eval_heldout_30.json").write_text(json.dumps({"reward": -99.0, "seed": s}))
         _run(tmp_path / "runs", f"ldpd_{s}", "ldpd", s, r + 50, 1.0)
     _run(tmp_path / "runs", "ldpd_student", "ldpd", 0, 99.0, 1.0,
          teaching={"execute": "student"})
@@ -118,7 +122,13 @@ def test_report_tables_cells_next_to_the_paper(tmp_path):
     missing = [r for r in rows if r["method"] == "mappo" and r["metric"] == "reward"]
     assert all(r["n"] == "0" and r["mean"] == "nan" for r in missing)  # missing, never 0
     # early exploration: episodes 0-4 000 of the curve, (-50 + r) / 2 per seed
-    assert "| 1 | easy | maa2c | -15.00 ± 12.42 (n=3) |" in text  # -20, -15, -10
+    # then the last 4 000 episodes (r), the 30-seed final (r), the held-out final (r + 2)
+    assert ("| 1 | easy | maa2c | -15.00 ± 12.42 (n=3) | 20.00 ± 24.84 (n=3) | "
+            "20.00 ± 24.84 (n=3) | 22.00 ± 24.84 (n=3), 300 seeds | 90% ± 0 (n=3) |") in text
+    assert "| 1 | easy | ldpd | 10.00 ± 12.42 (n=3) | 70.00 ± 24.84 (n=3) | 70.00 ± 24.84 (n=3) |  |" in text
+    early = list(csv.DictReader((out / "early.csv").open()))
+    held = [r for r in early if r["method"] == "maa2c" and r["density"] == "easy"][0]
+    assert float(held["heldout_mean"]) == 22.0 and held["heldout_n"] == "3"
     for png in ("fig4_reward.png", "fig4_success.png"):
         assert (out / png).stat().st_size > 10_000
     assert not (out / "fig4_entropy.png").exists()  # no metrics.csv here has the column
@@ -218,7 +228,7 @@ def test_re_evaluation_is_its_own_row_without_a_curve(tmp_path):
     assert "3 run directories: 3 training runs (3 evaluations again" in text
     assert ("| 1 | easy | ldpd[eval.deterministic=True] | -15.00 ± 12.42 (n=3) | "
             "20.00 ± 24.84 (n=3) |") in text
-    assert "| 1 | easy | ldpd | missing | 80.00 ± 24.84 (n=3) |" in text
+    assert "| 1 | easy | ldpd | missing | missing | 80.00 ± 24.84 (n=3) |" in text
     # and the other way round: a sampled run evaluated again with argmax actions
     d = _run(tmp_path / "more", "maa2c_0", "maa2c", 0, 40.0, 1.0, eval={"deterministic": False})
     (d / "eval_argmax.json").write_text(json.dumps({

@@ -214,13 +214,27 @@ def _again_run(run: dict, path: Path) -> dict:
     name = str(get(cfg, "algo.name"))
     method = (name + variant_suffix(cfg, name) + evaluated_apart(run["cfg"], result.get("remove_exited"))
               if run["cfg"] else run["method"])
-    return {**run, "eval": result, "cfg": cfg, "curve": None, "final_from": path.name,
-            "method": method}
+    return {**run, "eval": result, "cfg": cfg, "curve": None, "heldout": None,
+            "final_from": path.name, "method": method}
 
 
 def _again_files(d: Path) -> list[Path]:
     """A run's evaluations again (``AGAIN``, then ``eval_again_*.json`` in name order)."""
     return [d / n for n in AGAIN if (d / n).exists()] + sorted(d.glob("eval_again_*.json"))
+
+
+def _heldout(d: Path) -> tuple[int, dict] | None:
+    """The run's final checkpoint on the most held-out seeds (``eval_heldout_N.json``, made by
+    ``experiments/eval_again.py --held-out N``): (N, its evaluation), or None."""
+    found = []
+    for p in d.glob("eval_heldout_*.json"):
+        n = p.stem.rsplit("_", 1)[-1]
+        if n.isdigit():
+            try:
+                found.append((int(n), json.loads(p.read_text())))
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{p}: not JSON ({e})") from None
+    return max(found, key=lambda f: f[0]) if found else None
 
 
 def load_runs(paths) -> list[dict]:
@@ -249,6 +263,7 @@ def load_runs(paths) -> list[dict]:
                 run["method"] = method_name(cfg) if cfg else str(result.get("algo"))
                 with (d / "metrics.csv").open() as f:
                     run["curve"] = list(csv.DictReader(f))
+                run["heldout"] = _heldout(d)
             else:
                 algo = str(result.get("algo"))  # driver_expert, driver_llm, maa2c...
                 run["method"] = algo + (variant_suffix(cfg, algo) if cfg else "")
@@ -661,27 +676,43 @@ def variant_curves(runs, out: Path, key: str = "eval_reward", window: int = 10) 
     return paths
 
 
+def _last_window(curve, width: int = 4000) -> float:
+    """Mean evaluation reward over the curve's last ``width`` episodes."""
+    end = max(float(row["episode"]) for row in curve)
+    return _window_mean(curve, max(end - width, 0), end)
+
+
 def early_and_final(runs) -> tuple[list[str], list[dict]]:
     """Per method and cell: the mean evaluation reward over episodes 0-4 000 (the paper's
-    early exploration) and the final 30-seed reward, mean and 95% interval over seeds."""
-    lines = ["| Scenario | Density | Method | mean eval reward, episodes 0-4 000 | final reward "
-             "(30 seeds) | final success | seeds |", "|---|---|---|---|---|---|---|"]
+    early exploration) and over the last 4 000, the final 30-seed reward and, where the final
+    checkpoints were scored on held-out seeds (``eval_heldout_N.json``), that reward: a
+    30-seed final moves by up to ±13 against 300 seeds (results/heldout.md). Mean and 95%
+    interval over seeds."""
+    lines = ["| Scenario | Density | Method | mean eval reward, episodes 0-4 000 | last 4 000 "
+             "episodes | final reward (30 seeds) | final, held-out seeds | final success | "
+             "seeds |", "|---|---|---|---|---|---|---|---|---|"]
     rows = []
     train = [r for r in runs if r["kind"] == "train"]
     for s in SCENARIOS:
         for d in DENSITIES:
             for m in sorted({r["method"] for r in _select(train, scenario=s, density=d)}):
                 rs = _select(train, scenario=s, density=d, method=m)
-                early = [_window_mean(r["curve"], 0, 4000)
-                         for r in rs if r.get("curve")]  # a re-evaluation has no curve
-                e = mean_ci(early)
+                curves_ = [r["curve"] for r in rs if r.get("curve")]  # a re-evaluation: none
+                e = mean_ci([_window_mean(c, 0, 4000) for c in curves_])
+                last = mean_ci([_last_window(c) for c in curves_])
                 f = mean_ci([r["eval"]["reward"] for r in rs])
+                held = [r["heldout"] for r in rs if r.get("heldout")]
+                h = mean_ci([ev["reward"] for _, ev in held])
+                held_text = (f"{_fmt(*h)}, {'/'.join(sorted({str(n) for n, _ in held}))} seeds"
+                             if held else "")
                 sc = mean_ci([r["eval"]["success_rate"] for r in rs])
                 seeds = ",".join(str(r["seed"]) for r in sorted(rs, key=lambda r: r["seed"]))
-                lines.append(f"| {s} | {d} | {m} | {_fmt(*e)} | {_fmt(*f)} | "
-                             f"{_fmt(*sc, pct=True)} | {seeds} |")
+                lines.append(f"| {s} | {d} | {m} | {_fmt(*e)} | {_fmt(*last)} | {_fmt(*f)} | "
+                             f"{held_text} | {_fmt(*sc, pct=True)} | {seeds} |")
                 rows.append({"scenario": s, "density": d, "method": m, "early_mean": e[0],
-                             "early_ci95": e[1], "final_mean": f[0], "final_ci95": f[1],
+                             "early_ci95": e[1], "last4000_mean": last[0],
+                             "last4000_ci95": last[1], "final_mean": f[0], "final_ci95": f[1],
+                             "heldout_mean": h[0], "heldout_ci95": h[1], "heldout_n": h[2],
                              "success_mean": sc[0], "n": f[2], "seeds": seeds})
     return lines, rows
 

@@ -1,0 +1,70 @@
+"""results/lineage_counts.md: each Table II group's final checkpoints on the 30 final seeds
+with the paper's traffic counts (their eval.json) next to the same checkpoints with MARL_CAVs'
+counts (results/lineage_counts/, made by ``experiments/lineage_counts.sh``), and the paper's
+row; mean and 95% interval over the training seeds.
+
+Usage: .venv/bin/python experiments/lineage_counts_table.py  (from the repository root)"""
+import json
+from pathlib import Path
+
+from ldpd.report import PAPER_T2, mean_ci
+
+CELLS = ("s1_easy", "s1_medium", "s1_hard", "s2_easy", "s2_medium", "s2_hard")
+COUNTS = {"easy": "1-3 CAVs + 1-3 HVs", "medium": "2-4 + 2-4", "hard": "4-6 + 3-5"}
+PAPER_COUNTS = {"easy": "2-4 + 2-4", "medium": "4-6 + 4-6", "hard": "6-8 + 6-8"}
+
+
+def fmt(values) -> str:
+    m, ci, n = mean_ci(values)
+    return f"{m:.1f} ± {ci:.1f}" if n > 1 else f"{m:.1f}"
+
+
+def pct(evals, key="success_rate") -> str:
+    return f"{100 * sum(e[key] for e in evals) / len(evals):.0f}%"
+
+
+lines = ["# Final checkpoints with the lineage's traffic counts", "",
+         "The paper says its densities \"generate between 2-4, 4-6, and 6-8 CAVs and HVs\"; "
+         "this platform reads that as 2-4 CAVs and 2-4 HVs (easy), 4-6 and 4-6, 6-8 and 6-8. "
+         "MARL_CAVs, the lineage the paper's baselines come from (`merge_env_v1.py`), draws 1-3 CAVs "
+         "and 1-3 HVs (easy), 2-4 and 2-4 (medium), 4-6 and 3-5 (hard). Here each group's final "
+         "checkpoints, trained with the paper's reading, are scored again with the lineage's "
+         "counts on the same 30 final seeds (sampled actions, as eval.json). Mean ± 95% interval "
+         "over the training seeds 0, 2000, 2021; success, collision and speed: means; the paper's "
+         "Table II row in the last column.", "",
+         "```", "experiments/lineage_counts.sh", ".venv/bin/python experiments/lineage_counts_table.py", "```", "",
+         "| cell | runs | reward, the paper's counts (eval.json) | reward, the lineage's counts | "
+         "success | collision | m/s | the paper's row (reward / collision / m/s) |",
+         "|---|---|---|---|---|---|---|---|"]
+for cell in CELLS:
+    s, d = int(cell[1]), cell.split("_", 1)[1]
+    base = Path("results/lineage_counts") / cell
+    if not base.is_dir():
+        continue
+    teacher = base / "expert_fast" / "eval.json"
+    if teacher.exists():
+        t = json.loads(teacher.read_text())
+        lines.append(f"| {cell.replace('_', ' ')} | the teacher (`driver=expert`, fast) | | "
+                     f"{t['reward']:.1f} | {100 * t['success_rate']:.0f}% | "
+                     f"{t['collision_rate']:.2f} | {t['avg_speed']:.1f} | |")
+    groups: dict[str, list] = {}
+    for f in sorted(base.glob("*_seed*/eval.json")):
+        g = f.parent.name.rsplit("_seed", 1)[0]
+        own = Path(f"results/paper_{cell}/{f.parent.name}_population/eval.json")
+        groups.setdefault(g, []).append((json.loads(own.read_text()), json.loads(f.read_text())))
+    for g, pairs in groups.items():
+        own, new = [p[0] for p in pairs], [p[1] for p in pairs]
+        algo = "ldpd" if g.startswith("ldpd") else g.split("_", 1)[0]
+        paper = PAPER_T2.get((d, algo), {}).get(s)
+        ref = f"{paper[0]:.2f} / {paper[1]:.2f} / {paper[2]:.2f}" if paper else ""
+        lines.append(
+            f"| {cell.replace('_', ' ')} | {g} ({len(pairs)}) | {fmt([e['reward'] for e in own])} | "
+            f"**{fmt([e['reward'] for e in new])}** | {pct(own)} / {pct(new)} | "
+            f"{sum(e['collision_rate'] for e in own) / len(own):.2f} / "
+            f"{sum(e['collision_rate'] for e in new) / len(new):.2f} | "
+            f"{sum(e['avg_speed'] for e in own) / len(own):.1f} / "
+            f"{sum(e['avg_speed'] for e in new) / len(new):.1f} | {ref} |")
+lines += ["", "Success, collision and m/s: the paper's counts / the lineage's counts. Counts: "
+          + "; ".join(f"{d}: paper {PAPER_COUNTS[d]}, lineage {COUNTS[d]}" for d in COUNTS) + "."]
+Path("results/lineage_counts.md").write_text("\n".join(lines) + "\n")
+print("\n".join(lines))

@@ -1,0 +1,8 @@
+- driver=expert
+- scenario=1
+- density=easy
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- +env.overrides.cav_range=[1,3]
+- +env.overrides.hv_range=[1,3]
+- record.enabled=false

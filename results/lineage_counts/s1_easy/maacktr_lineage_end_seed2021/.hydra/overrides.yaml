@@ -1,0 +1,4 @@
+- checkpoint=results/paper_s1_easy/maacktr_lineage_end_seed2021_population
+- +env.overrides.cav_range=[1,3]
+- +env.overrides.hv_range=[1,3]
+- record.enabled=false

@@ -1,0 +1,8 @@
+- driver=expert
+- scenario=1
+- density=hard
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- +env.overrides.cav_range=[4,6]
+- +env.overrides.hv_range=[3,5]
+- record.enabled=false

@@ -1,0 +1,4 @@
+- checkpoint=results/paper_s1_hard/mappo_lineage_end_seed0_population
+- +env.overrides.cav_range=[4,6]
+- +env.overrides.hv_range=[3,5]
+- record.enabled=false

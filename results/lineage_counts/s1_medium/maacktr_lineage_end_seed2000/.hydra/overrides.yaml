@@ -1,0 +1,4 @@
+- checkpoint=results/paper_s1_medium/maacktr_lineage_end_seed2000_population
+- +env.overrides.cav_range=[2,4]
+- +env.overrides.hv_range=[2,4]
+- record.enabled=false

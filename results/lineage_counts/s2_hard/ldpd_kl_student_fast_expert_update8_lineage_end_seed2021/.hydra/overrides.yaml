@@ -1,0 +1,4 @@
+- checkpoint=results/paper_s2_hard/ldpd_kl_student_fast_expert_update8_lineage_end_seed2021_population
+- +env.overrides.cav_range=[4,6]
+- +env.overrides.hv_range=[3,5]
+- record.enabled=false

@@ -1,0 +1,8 @@
+- driver=expert
+- scenario=2
+- density=medium
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- +env.overrides.cav_range=[2,4]
+- +env.overrides.hv_range=[2,4]
+- record.enabled=false

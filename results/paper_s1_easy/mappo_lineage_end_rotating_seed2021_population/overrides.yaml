@@ -1,0 +1,7 @@
+- experiment=paper
+- algo=mappo
+- scenario=1
+- density=easy
+- seed=2021
+- eval.interval_seeds=rotating
+- train.progress=log

@@ -1,0 +1,7 @@
+- experiment=paper
+- algo=mappo
+- scenario=2
+- density=hard
+- seed=2000
+- eval.interval_seeds=rotating
+- train.progress=log

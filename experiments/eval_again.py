@@ -43,12 +43,24 @@ def argmax_run(run: Path) -> bool:
     raise FileNotFoundError(f"{run}: no .hydra/config.yaml (not a run directory)")
 
 
+def own_env(run: Path) -> list[str]:
+    """The run's own ``env.overrides.*`` command-line items (its traffic counts, say), which
+    ldpd.evaluate does not take from a checkpoint by itself (only the observation's): without
+    them an evaluation again would score the run in another env than its eval.json."""
+    for p in (run / ".hydra" / "overrides.yaml", run / "overrides.yaml"):
+        if p.exists():
+            items = yaml.safe_load(p.read_text()) or []
+            return [str(o) for o in items if str(o).lstrip("+~").startswith("env.overrides.")]
+    return []
+
+
 def again(run: Path, out: Path, overrides: list[str]) -> dict:
-    """ldpd.evaluate of the run's checkpoint with ``overrides``, kept in ``out``."""
+    """ldpd.evaluate of the run's checkpoint in its own env with ``overrides``, kept in ``out``."""
     if not out.exists():
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run([".venv/bin/python", "-m", "ldpd.evaluate", f"checkpoint={run}",
-                            *overrides, "record.enabled=false", f"hydra.run.dir={tmp}"],
+                            *own_env(run), *overrides, "record.enabled=false",
+                            f"hydra.run.dir={tmp}"],
                            check=True, env=ENV, stdout=subprocess.DEVNULL)
             out.write_text((Path(tmp) / "eval.json").read_text())
     return json.loads(out.read_text())

@@ -228,6 +228,22 @@ def test_evaluate_counts_a_key_set_under_an_observation_key_as_set():
     assert _overridden(("density",), ["density=hard"]) and not _overridden(("density",), [])
 
 
+def test_evaluate_names_the_training_env_it_does_not_run():
+    """A checkpoint trained with MARL_CAVs' traffic counts (env.overrides.cav_range / hv_range),
+    scored without them, says so (warning and eval.json's trained_on); observation keys and the
+    run env keys are carried, so they never count; the same values given again do not count."""
+    from omegaconf import OmegaConf
+
+    from ldpd.evaluate import not_carried
+
+    trained = {"cav_range": [1, 3], "hv_range": [1, 3], "obs_target_speed": True,
+               "remove_exited": False}
+    assert not_carried(trained, {}) == {"cav_range": ([1, 3], None), "hv_range": ([1, 3], None)}
+    now = OmegaConf.create({"cav_range": [1, 3], "hv_range": [2, 4]})
+    assert not_carried(trained, dict(now)) == {"hv_range": ([1, 3], [2, 4])}
+    assert not_carried({"obs_target_speed": True}, {}) == {}
+
+
 def test_wandb_offline_logger(tmp_path):
     run_dir = tmp_path / "wb"
     r = cli("ldpd.run", "experiment=smoke", "train.episodes=3", "logger=wandb", SHORT,

@@ -138,6 +138,15 @@ def _trained_method(trained: dict, deterministic: bool, remove_exited: bool) -> 
     return method_name(cfg) + evaluated_apart(trained, remove_exited)
 
 
+def not_carried(trained_over: dict, now_over: dict) -> dict:
+    """The checkpoint's ``env.overrides`` that this evaluation runs without or otherwise
+    (traffic counts, reward weights: only the observation's keys, ``OBSERVATION_KEYS``, and the
+    ``RUN_ENV_KEYS`` are taken from a checkpoint), so that a score in another env than the
+    training's is said, not silent: ``{key: (trained value, this evaluation's or None)}``."""
+    return {k: (v, now_over.get(k)) for k, v in trained_over.items()
+            if k not in OBSERVATION_KEYS and k not in RUN_ENV_KEYS and now_over.get(k) != v}
+
+
 def evaluate(cfg: DictConfig, run_dir: str) -> dict:
     if (cfg.checkpoint is None) == (cfg.driver is None):
         raise ValueError("give exactly one of checkpoint=PATH or driver=expert|llm")
@@ -176,13 +185,20 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
                             if k in trained_over) + " (the rest at their defaults); "
                 f"evaluate it with those ({str(e).splitlines()[0]})") from None
         act = student_act(algo.actor, bool(cfg.eval.deterministic), device)
+        apart = not_carried(dict(trained_over), dict(cfg.env.overrides))
+        if apart:
+            log.warning("checkpoint %s was trained with %s; this evaluation runs %s (add the "
+                        "training's values to the command to score it in its own env)",
+                        cfg.checkpoint, ", ".join(f"env.overrides.{k}={v[0]}" for k, v in apart.items()),
+                        ", ".join(f"env.overrides.{k}={v[1]}" for k, v in apart.items()))
         name = trained["algo"]["name"]
         extra = {"checkpoint": str(cfg.checkpoint), "trained_on": {
             "scenario": trained["scenario"], "density": trained["density"],
             **{k: run_env_value(trained, k) for k in RUN_ENV_KEYS},
             "episodes": int(state["episode"]), "seed": trained["seed"],
             "method": _trained_method(trained, bool(cfg.eval.deterministic),
-                                      bool(env_overrides(cfg)["remove_exited"]))}}
+                                      bool(env_overrides(cfg)["remove_exited"])),
+            **({"env_overrides_not_applied": {k: v[0] for k, v in apart.items()}} if apart else {})}}
     else:
         if cfg.driver not in DRIVERS:
             raise ValueError(f"driver={cfg.driver!r}: allowed values are {', '.join(DRIVERS)}")

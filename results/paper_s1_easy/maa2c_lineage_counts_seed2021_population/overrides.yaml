@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=maa2c
+- scenario=1
+- density=easy
+- seed=2021
+- +env.overrides.cav_range=[1,3]
+- +env.overrides.hv_range=[1,3]
+- train.progress=log

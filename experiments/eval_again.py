@@ -54,12 +54,19 @@ def own_env(run: Path) -> list[str]:
     return []
 
 
+def _key(item: str) -> str:
+    return item.split("=", 1)[0].lstrip("+~")
+
+
 def again(run: Path, out: Path, overrides: list[str]) -> dict:
-    """ldpd.evaluate of the run's checkpoint in its own env with ``overrides``, kept in ``out``."""
+    """ldpd.evaluate of the run's checkpoint in its own env with ``overrides`` (which win over
+    the run's own items of the same key: Hydra refuses a key given twice), kept in ``out``."""
     if not out.exists():
+        given = {_key(o) for o in overrides}
+        own = [o for o in own_env(run) if _key(o) not in given]
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run([".venv/bin/python", "-m", "ldpd.evaluate", f"checkpoint={run}",
-                            *own_env(run), *overrides, "record.enabled=false",
+                            *own, *overrides, "record.enabled=false",
                             f"hydra.run.dir={tmp}"],
                            check=True, env=ENV, stdout=subprocess.DEVNULL)
             out.write_text((Path(tmp) / "eval.json").read_text())

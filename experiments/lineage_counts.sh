@@ -13,6 +13,9 @@ counts() {  # the lineage's [CAVs] [HVs] per density
   case $1 in easy) echo "[1,3] [1,3]" ;; medium) echo "[2,4] [2,4]" ;; hard) echo "[4,6] [3,5]" ;; esac
 }
 for cell in ${@:-s1_easy s1_medium s1_hard s2_easy s2_medium s2_hard}; do
+  case $cell in s[12]_easy|s[12]_medium|s[12]_hard) ;;
+    *) echo "lineage_counts: cell $cell: allowed s1_easy s1_medium s1_hard s2_easy s2_medium s2_hard" >&2; exit 2 ;;
+  esac
   s=${cell:1:1}; d=${cell#*_}
   set -- $(counts "$d"); cav=$1 hv=$2
   env_args="+env.overrides.cav_range=$cav +env.overrides.hv_range=$hv record.enabled=false"

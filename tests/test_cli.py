@@ -244,6 +244,29 @@ def test_evaluate_names_the_training_env_it_does_not_run():
     assert not_carried({"obs_target_speed": True}, {}) == {}
 
 
+def test_evaluate_reports_a_checkpoints_traffic_counts_it_does_not_run(tmp_path):
+    """End to end: a run trained with one CAV and one HV, evaluated without naming the counts,
+    warns and records them in eval.json; given them again it scores its own final evaluation."""
+    run = train(tmp_path, "counts", "train.episodes=3", SHORT, "+env.overrides.cav_range=[1,1]",
+                "+env.overrides.hv_range=[1,1]")
+    own = json.loads((run / "eval.json").read_text())
+    r = cli("ldpd.evaluate", f"checkpoint={run}", SHORT, "eval.seeds=[0,20]",
+            f"hydra.run.dir={tmp_path / 'apart'}", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    said = r.stdout + r.stderr  # Hydra logs to stdout
+    assert "WARNING" in said and "env.overrides.cav_range=[1, 1]" in said
+    assert "env.overrides.hv_range=None" in said
+    apart = json.loads((tmp_path / "apart" / "eval.json").read_text())
+    assert apart["trained_on"]["env_overrides_not_applied"] == {"cav_range": [1, 1], "hv_range": [1, 1]}
+    r = cli("ldpd.evaluate", f"checkpoint={run}", SHORT, "eval.seeds=[0,20]",
+            "+env.overrides.cav_range=[1,1]", "+env.overrides.hv_range=[1,1]",
+            f"hydra.run.dir={tmp_path / 'same'}", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    same = json.loads((tmp_path / "same" / "eval.json").read_text())
+    assert "env_overrides_not_applied" not in same["trained_on"]
+    assert same["reward"] == pytest.approx(own["reward"], abs=1e-9)
+
+
 def test_wandb_offline_logger(tmp_path):
     run_dir = tmp_path / "wb"
     r = cli("ldpd.run", "experiment=smoke", "train.episodes=3", "logger=wandb", SHORT,

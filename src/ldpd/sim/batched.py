@@ -372,6 +372,9 @@ class BatchedMergeEnv(BatchedEnvBase):
         rel = xp.concatenate([nb[..., :1], nb[..., 1:5] - ego[:, :, None, 1:5], nb[..., 5:]],
                              axis=3)
         rel = xp.where(valid[..., None], rel, 0.0)
+        if rel.shape[2] < K - 1:  # fewer other vehicles than neighbour rows (e.g. 1 CAV + 1 HV):
+            pad = xp.zeros((B, A, K - 1 - rel.shape[2], rel.shape[3]))  # absent, as the spec's K
+            rel = xp.concatenate([rel, pad], axis=2)
         out = xp.concatenate([ego[:, :, None, :], rel], axis=2) / self._scale
         if self.cfg["obs_clip"]:
             out[..., 1:5] = xp.clip(out[..., 1:5], -1, 1)

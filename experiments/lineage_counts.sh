@@ -9,16 +9,14 @@ set -u
 cd "$(dirname "$0")/.."
 export LITELLM_LOCAL_MODEL_COST_MAP=True OMP_NUM_THREADS=1 WANDB_MODE=disabled MPLBACKEND=Agg
 NAMES="maa2c_lineage_end mappo_lineage_end maacktr_lineage_end ldpd_kl_student_fast_expert_lineage_end ldpd_kl_student_fast_expert_update8_lineage_end"
-counts() {  # the lineage's [CAVs] [HVs] per density
-  case $1 in easy) echo "[1,3] [1,3]" ;; medium) echo "[2,4] [2,4]" ;; hard) echo "[4,6] [3,5]" ;; esac
-}
 for cell in ${@:-s1_easy s1_medium s1_hard s2_easy s2_medium s2_hard}; do
   case $cell in s[12]_easy|s[12]_medium|s[12]_hard) ;;
     *) echo "lineage_counts: cell $cell: allowed s1_easy s1_medium s1_hard s2_easy s2_medium s2_hard" >&2; exit 2 ;;
   esac
   s=${cell:1:1}; d=${cell#*_}
-  set -- $(counts "$d"); cav=$1 hv=$2
-  env_args="+env.overrides.cav_range=$cav +env.overrides.hv_range=$hv record.enabled=false"
+  # the lineage's counts (ldpd.envs.config.TRAFFIC; before env.traffic these files were made
+  # with the same counts as +env.overrides.cav_range / hv_range)
+  env_args="env.traffic=lineage record.enabled=false"
   out=results/lineage_counts/$cell/expert_fast
   if [ ! -f "$out/eval.json" ]; then
     cmd=".venv/bin/python -m ldpd.evaluate driver=expert scenario=$s density=$d teacher.expert.cruise_speed=30 teacher.expert.time_gap=0.6 $env_args hydra.run.dir=$out"

@@ -157,6 +157,7 @@ def test_sweep_two_seeds(tmp_path, launcher):
     ("env.workers=2 env.backend=highway", ["env.workers=2", "env.backend=batched"], 2),
     ("env.workers=0", ["env.workers=0", "> 0"], 2),
     ("eval.interval_seeds=random", ["eval.interval_seeds='random'", "fixed, rotating"], 2),
+    ("env.traffic=marl_cavs", ["traffic='marl_cavs'", "paper, lineage"], 2),
     ("algo=ldpd teaching.lambda_floor=20", ["teaching.lambda_floor=20", "teaching.lambda0=10"], 2),
     ("algo=ldpd teaching.lambda_floor=1", ["teaching.lambda_floor=1", "teaching.execute=student"], 2),
     ("algo=ldpd teaching.execute=student teaching.lambda_floor_until=5000",
@@ -265,6 +266,28 @@ def test_evaluate_reports_a_checkpoints_traffic_counts_it_does_not_run(tmp_path)
     same = json.loads((tmp_path / "same" / "eval.json").read_text())
     assert "env_overrides_not_applied" not in same["trained_on"]
     assert same["reward"] == pytest.approx(own["reward"], abs=1e-9)
+
+
+def test_evaluate_carries_a_checkpoints_traffic(tmp_path):
+    """A run trained with env.traffic=lineage scores its own final evaluation when evaluated
+    without naming it (its eval.json says which counts); env.traffic=paper given scores it
+    among the paper's counts and says so too."""
+    run = train(tmp_path, "lineage", "train.episodes=2", SHORT, "env.traffic=lineage")
+    own = json.loads((run / "eval.json").read_text())
+    assert (own["traffic"], own["cav_range"], own["hv_range"]) == ("lineage", [1, 3], [1, 3])
+    seeds = "eval.seeds=[0,20]"  # the smoke experiment's final evaluation
+    same = cli("ldpd.evaluate", f"checkpoint={run}", SHORT, seeds,
+               f"hydra.run.dir={tmp_path / 'same'}", cwd=tmp_path)
+    assert same.returncode == 0, same.stderr[-3000:]
+    got = json.loads((tmp_path / "same" / "eval.json").read_text())
+    assert got["traffic"] == got["trained_on"]["traffic"] == "lineage"
+    assert got["cav_range"] == [1, 3] and got["reward"] == pytest.approx(own["reward"], abs=1e-9)
+    paper = cli("ldpd.evaluate", f"checkpoint={run}", SHORT, seeds, "env.traffic=paper",
+                f"hydra.run.dir={tmp_path / 'paper'}", cwd=tmp_path)
+    assert paper.returncode == 0, paper.stderr[-3000:]
+    other = json.loads((tmp_path / "paper" / "eval.json").read_text())
+    assert (other["traffic"], other["cav_range"], other["trained_on"]["traffic"]) == \
+        ("paper", [2, 4], "lineage")
 
 
 def test_wandb_offline_logger(tmp_path):

@@ -78,6 +78,41 @@ def test_spawn_counts_cover_range_and_never_overlap(scenario, density):
     assert cav_seen == set(range(lo, hi + 1)) and hv_seen == set(range(lo, hi + 1))
 
 
+@pytest.mark.parametrize("density,cavs,hvs", [("easy", {1, 2, 3}, {1, 2, 3}),
+                                             ("medium", {2, 3, 4}, {2, 3, 4}),
+                                             ("hard", {4, 5, 6}, {3, 4, 5})])
+def test_lineage_traffic_draws_marl_cavs_counts(density, cavs, hvs):
+    """traffic=lineage: MARL_CAVs' merge_env_v1 counts (hard: 4-6 CAVs but 3-5 HVs), the
+    same episode counts in highway-env and the batched simulator for the same seeds."""
+    from ldpd.sim.batched import BatchedMergeEnv
+
+    import torch
+
+    cfg = {"scenario": 1, "density": density, "traffic": "lineage"}
+    env = make(**cfg)
+    seeds = list(range(60))
+    be = BatchedMergeEnv(cfg, num_envs=len(seeds), seed=0)
+    be.reset(be.reset().empty().set("episode_seed", torch.tensor(seeds)))
+    seen = set()
+    for b, (n_cav, n_hv) in enumerate(zip(*be.counts())):
+        env.reset(seed=seeds[b])
+        assert (int(n_cav), int(n_hv)) == (env.n_cav, env.n_hv)
+        seen.add((env.n_cav, env.n_hv))
+    assert {c for c, _ in seen} == cavs and {h for _, h in seen} == hvs
+    # cav_range set one by one still wins over the reading
+    one = validate_config({**cfg, "cav_range": [1, 1]})
+    assert one["density_ranges"][density][1] == [min(hvs), max(hvs)]
+
+
+def test_traffic_names_its_readings():
+    with pytest.raises(ConfigError, match="traffic='marl': allowed values are paper, lineage"):
+        validate_config({"traffic": "marl"})
+    own = {d: [[1, 1], [1, 1]] for d in DENSITIES}
+    assert validate_config({"density_ranges": own})["density_ranges"] == own  # paper's: yours
+    with pytest.raises(ConfigError, match="traffic='lineage' and density_ranges both"):
+        validate_config({"traffic": "lineage", "density_ranges": own})
+
+
 def test_cavs_split_between_main_road_and_ramp():
     env = make(scenario=1, density="medium", cav_range=[4, 4], hv_range=[0, 0])
     env.reset(seed=3)

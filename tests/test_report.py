@@ -328,6 +328,27 @@ def test_a_config_from_before_a_key_is_labelled_by_what_it_ran_with():
                                 "eval.deterministic=True]")
 
 
+def test_marl_cavs_counts_given_one_by_one_are_the_lineage_traffic():
+    """A run trained with env.traffic=lineage and one from before that key trained with the
+    same counts as env.overrides (s1 easy: cav_range [1, 3], hv_range [1, 3]) are one method;
+    other counts, or these counts on another density, stay overrides of their own."""
+    from ldpd.report import method_name
+
+    env = {"num_envs": 8, "speed_limit": 30.0, "remove_exited": False}
+    run = {"algo": {"name": "maa2c"}, "density": "easy", "train": {"update_schedule": "batch"},
+           "eval": {"deterministic": False}}
+    counts = {"cav_range": [1, 3], "hv_range": [1, 3]}
+    assert method_name({**run, "env": {**env, "traffic": "lineage"}}) == "maa2c[env.traffic=lineage]"
+    assert method_name({**run, "env": {**env, "overrides": counts}}) == "maa2c[env.traffic=lineage]"
+    hard = {**run, "density": "hard", "env": {**env, "overrides": {"cav_range": [4, 6],
+                                                                   "hv_range": [3, 5]}}}
+    assert method_name(hard) == "maa2c[env.traffic=lineage]"
+    assert method_name({**run, "density": "medium", "env": {**env, "overrides": counts}}) == \
+        "maa2c[env.cav_range=[1, 3],env.hv_range=[1, 3]]"
+    assert method_name({**run, "env": {**env, "overrides": {**counts, "hv_range": [1, 1]}}}) == \
+        "maa2c[env.cav_range=[1, 3],env.hv_range=[1, 1]]"
+
+
 def test_an_algorithms_own_hyperparameter_makes_a_row_of_its_own(tmp_path):
     # MAPPO with one epoch a batch is not a seed of the default MAPPO (4 epochs): before, the
     # first in path order was kept and the other counted as its repeat

@@ -76,6 +76,11 @@ class EnvConfig:
     # speed. So false is the lineage's episode, where the paper's figures come from; true (ours
     # before the seventh session) ends a CAV's episode at the end of the road (docs/env.md).
     remove_exited: bool = False
+    # The CAV and HV counts per density: paper (the paper's text: 2-4, 4-6, 6-8 CAVs and HVs)
+    # or lineage (MARL_CAVs' env: easy 1-3 + 1-3, medium 2-4 + 2-4, hard 4-6 + 3-5), where the
+    # paper's figures come from: trained in lineage counts, s1 easy MAA2C and LDPD reach their
+    # Table II rows (66.6 / 78.0 against 67.52 / 80.44; results/README.md).
+    traffic: str = "paper"
     overrides: dict = field(default_factory=dict)  # any ldpd/merge-v0 config key
 
 

@@ -30,7 +30,7 @@ from ldpd.config import (ExperimentConfigError, algo_config, check, conf_dir, en
 from ldpd.dilu import DiLuConfig, DiLuDriver  # noqa: E402
 from ldpd.schema import nested_config  # noqa: E402
 from ldpd.envs.config import (OBSERVATION_KEYS, RUN_ENV_KEYS, ConfigError,  # noqa: E402
-                              run_env_value)
+                              run_env_value, traffic_counts)
 from ldpd.evaluation import run_episodes, student_act, summarise  # noqa: E402
 from ldpd.record import RunRecorder  # noqa: E402
 from ldpd.teacher.llm import LLMSetupError  # noqa: E402
@@ -233,7 +233,8 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
     result = {"algo": name, "scenario": int(cfg.scenario), "density": str(cfg.density),
               "seed": int(cfg.seed), "backend": str(cfg.env.backend),
               "deterministic": bool(cfg.eval.deterministic),
-              "remove_exited": bool(env_overrides(cfg)["remove_exited"]), **summarise(episodes),
+              "remove_exited": bool(env_overrides(cfg)["remove_exited"]),
+              **traffic_counts(env_overrides(cfg)), **summarise(episodes),
               **extra}
     if teacher is not None:
         stats = teacher.stats_dict()

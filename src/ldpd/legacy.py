@@ -31,8 +31,8 @@ LEGACY = {
     # before eval.deterministic (sixth session) evaluations played the argmax
     "eval.deterministic": lambda cfg: True,
     # before env.speed_limit (fourth session) the lanes had highway-env's 20 m/s, and before
-    # env.remove_exited (seventh) vehicles left at the road's end, unless env.overrides said
-    # otherwise
+    # env.remove_exited (seventh) vehicles left at the road's end, and before env.traffic
+    # (twenty-first) the counts were the paper's, unless env.overrides said otherwise
     **{f"env.{k}": functools.partial(run_env_value, key=k) for k in RUN_ENV_KEYS},
 }
 

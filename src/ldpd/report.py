@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ldpd.envs.config import RUN_ENV_KEYS, run_env_value
+from ldpd.envs.config import RUN_ENV_KEYS, TRAFFIC, run_env_value
 from ldpd.legacy import LEGACY, get
 
 SCENARIOS = (1, 2)
@@ -55,7 +55,7 @@ VARIANT_KEYS = {"teaching.execute": "teacher", "teaching.lambda0": 10.0, "teachi
                 "teacher.model": "ldpd_expert/v1", "teacher.query": "every",
                 "teacher.expert.cruise_speed": 25.0, "teacher.expert.time_gap": 1.0,
                 "env.speed_limit": 30.0, "env.remove_exited": False, "algo.reward_type": "local",
-                "algo.action_masking": True, "eval.deterministic": False,
+                "env.traffic": "paper", "algo.action_masking": True, "eval.deterministic": False,
                 "eval.interval_seeds": "fixed"}
 
 # ---------------------------------------------------------------------- the paper's numbers
@@ -120,6 +120,18 @@ def _config(d: Path) -> dict | None:
 
 
 ENV_KEYS = tuple(f"env.{k}" for k in RUN_ENV_KEYS)
+COUNT_KEYS = ("cav_range", "hv_range")
+
+
+def _counts_as_traffic(cfg: dict) -> str | None:
+    """The ``TRAFFIC`` reading whose counts a run's ``env.overrides.cav_range`` and ``hv_range``
+    are for its density (runs before env.traffic gave MARL_CAVs' counts that way), or None."""
+    over = get(cfg, "env.overrides") or {}
+    if not all(k in over for k in COUNT_KEYS):
+        return None
+    counts = [list(over[k]) for k in COUNT_KEYS]
+    return next((name for name, by in TRAFFIC.items()
+                 if by.get(cfg.get("density")) == counts), None)
 
 
 def variant_suffix(cfg: dict, name: str) -> str:
@@ -140,6 +152,8 @@ def variant_suffix(cfg: dict, name: str) -> str:
         v = get(cfg, key)
         if v is None and key in LEGACY:
             v = LEGACY[key](cfg)
+        if key == "env.traffic" and v == default:  # the same counts given one by one
+            v = _counts_as_traffic(cfg) or v
         if key == "train.update_schedule" and get(cfg, "env.num_envs") == 1:
             continue  # with one env both schedules are one update per episode
         if v is not None and v != default:
@@ -147,7 +161,9 @@ def variant_suffix(cfg: dict, name: str) -> str:
     if not driver:  # the algorithm's own hyperparameters (algo.epochs, algo.lr, algo.kfac.lr...)
         extra += [f"{k}={v}" for k, v in _algo_changes(cfg, name) if k not in VARIANT_KEYS]
     # any other change to the env itself (e.g. env.overrides.duration=10) is another experiment
-    overrides = get(cfg, "env.overrides") or {}
+    overrides = dict(get(cfg, "env.overrides") or {})
+    if _counts_as_traffic(cfg) not in (None, "paper"):  # named as env.traffic above
+        overrides = {k: v for k, v in overrides.items() if k not in COUNT_KEYS}
     extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides) if k not in RUN_ENV_KEYS]
     return f"[{','.join(extra)}]" if extra else ""
 
@@ -579,6 +595,18 @@ def _legend(ax, handles) -> None:
               framealpha=0.6)
 
 
+def _legend_labels(runs, width: int = 95) -> list[str]:
+    """Legend lines of one panel's methods in ``_panel``'s order (sorted), each with its number
+    of seeds, wrapped at the settings' commas."""
+    import textwrap
+
+    out = []
+    for m in sorted({r["method"] for r in runs}):
+        n = sum(r["method"] == m for r in runs)
+        out.append("\n  ".join(textwrap.wrap(f"{m.replace(',', ', ')} (n={n})", width)))
+    return out
+
+
 def _colours(methods):
     import matplotlib.pyplot as plt
 
@@ -655,20 +683,27 @@ def variant_curves(runs, out: Path, key: str = "eval_reward", window: int = 10) 
             order = sorted(groups, key=lambda g: (g != "", g))  # today's protocol first
             cols = min(3, len(order))
             nrows = -(-len(order) // cols)
-            fig, axes = plt.subplots(nrows, cols, figsize=(6 * cols, 5.2 * nrows),
-                                     squeeze=False)
             colour = _colours({r["method"] for g in groups.values() for r in g})
+            # each panel's legend in a strip of its own under it, long LDPD labels wrapped:
+            # inside the panel, tight_layout shrank the axes to make room for it
+            labels = {g: _legend_labels(groups[g]) for g in order}
+            strip = [max(sum(t.count("\n") + 1 for t in labels[g])
+                         for g in order[r * cols:(r + 1) * cols]) for r in range(nrows)]
+            ratios = [h for r in range(nrows) for h in (4.0, 0.16 * strip[r] + 0.2)]
+            fig = plt.figure(figsize=(6 * cols, sum(ratios) + 0.6))
+            grid = fig.add_gridspec(2 * nrows, cols, height_ratios=ratios)
             for k, g in enumerate(order):
-                ax = axes[k // cols][k % cols]
+                r, c = divmod(k, cols)
+                ax, below = fig.add_subplot(grid[2 * r, c]), fig.add_subplot(grid[2 * r + 1, c])
                 handles: dict = {}
                 _panel(ax, groups[g], key, window, colour, handles)
                 ax.set_title("today's protocol" if not g else g.replace(",", ", "),
                              fontsize=9, wrap=True)
-                _legend(ax, handles)
-            for k in range(len(order), nrows * cols):
-                axes[k // cols][k % cols].axis("off")
+                below.axis("off")
+                below.legend([h for h, _ in handles.values()], labels[g], loc="upper center",
+                             fontsize=6.5, frameon=False).set_in_layout(False)
             fig.suptitle(f"scenario {s}, {d}: every training run, one panel per protocol")
-            fig.tight_layout()
+            fig.tight_layout(rect=(0, 0, 1, 1 - 0.5 / fig.get_figheight()))  # the suptitle's
             path = out / f"curves_s{s}_{d}_{_key_name(key)}.png"
             fig.savefig(path, dpi=90)
             plt.close(fig)

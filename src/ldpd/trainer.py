@@ -31,6 +31,7 @@ from torchrl.modules import MaskedCategorical, ProbabilisticActor
 
 from ldpd.config import ExperimentConfigError, env_overrides
 from ldpd.legacy import run_values
+from ldpd.envs.config import traffic_counts
 from ldpd.environment import (base_env, make_env, make_policy, record_transform,
                               teacher_transform)
 from ldpd.evaluation import run_episode_groups, run_episodes, student_act, summarise
@@ -541,7 +542,8 @@ class Trainer:
         result = {"algo": cfg.algo.name, "scenario": int(cfg.scenario),
                   "density": str(cfg.density), "seed": int(cfg.seed),
                   "deterministic": bool(cfg.eval.deterministic),
-                  "remove_exited": bool(env_overrides(cfg)["remove_exited"]), **summary}
+                  "remove_exited": bool(env_overrides(cfg)["remove_exited"]),
+                  **traffic_counts(env_overrides(cfg)), **summary}
         if self.teacher_cfg is not None:  # how much of the teaching was the teacher's own answer
             st = self._teacher_stats()
             result["teacher_model"] = str(self.teacher_cfg.model)

@@ -21,6 +21,14 @@ STATE_FEATURES = ("presence", "is_cav", "x", "y", "vx", "vy", "cos_h", "sin_h")
 DENSITIES = ("easy", "medium", "hard")
 TERMINATE_ON = ("cav_crash", "any_crash", "never")
 OBS_BACKENDS = ("numpy", "highway")
+#: density -> [[CAV min, max], [HV min, max]] of each reading of the traffic counts. "paper": the
+#: paper's text (2-4, 4-6, 6-8 CAVs and HVs); "lineage": MARL_CAVs' merge_env_v1._reset (easy
+#: 1-3 + 1-3, medium 2-4 + 2-4, hard 4-6 CAVs + 3-5 HVs), where the paper's figures come from
+#: (docs/env.md, results/lineage_counts.md).
+TRAFFIC = {
+    "paper": {"easy": [[2, 4], [2, 4]], "medium": [[4, 6], [4, 6]], "hard": [[6, 8], [6, 8]]},
+    "lineage": {"easy": [[1, 3], [1, 3]], "medium": [[2, 4], [2, 4]], "hard": [[4, 6], [3, 5]]},
+}
 
 # IDM + MOBIL parameters of the HVs (reference.md section 1, lineage values). DISTANCE_WANTED is
 # highway-env's jam distance; the lineage wrote it as 5 m + vehicle length.
@@ -40,7 +48,10 @@ HV_PARAMS = {
 LDPD_DEFAULTS: dict[str, Any] = {
     "scenario": 1,
     "density": "easy",
-    # (CAV range, HV range), inclusive, drawn uniformly per episode.
+    # Traffic counts per density: "paper" (the paper's "2-4, 4-6, and 6-8 CAVs and HVs") or
+    # "lineage" (what MARL_CAVs' merge_env_v1 drew, fewer, see TRAFFIC). It sets density_ranges.
+    "traffic": "paper",
+    # (CAV range, HV range), inclusive, drawn uniformly per episode; TRAFFIC[traffic] unless set.
     "density_ranges": {
         "easy": [[2, 4], [2, 4]],
         "medium": [[4, 6], [4, 6]],
@@ -142,10 +153,10 @@ def _range(key: str, v: Any) -> None:
         raise ConfigError(f"{key}={v!r}: expected [min, max] integers with 0 <= min <= max")
 
 
-#: the env keys a run sets as ``env.KEY`` (``ldpd.config.EnvConfig``), whose run-level default
-#: differs from the env's own (``LDPD_DEFAULTS``): an old run's config without the key ran with
-#: its ``env.overrides.KEY`` or the env's default
-RUN_ENV_KEYS = ("speed_limit", "remove_exited")
+#: the env keys a run sets as ``env.KEY`` (``ldpd.config.EnvConfig``) and a checkpoint's
+#: evaluation takes from its training: an old run's config without the key ran with its
+#: ``env.overrides.KEY`` or the env's default (``LDPD_DEFAULTS``)
+RUN_ENV_KEYS = ("speed_limit", "remove_exited", "traffic")
 
 
 def run_env_value(run_cfg: dict, key: str):
@@ -187,6 +198,14 @@ def validate_config(overrides: dict | None, base: dict | None = None) -> dict:
         raise ConfigError(f"scenario={cfg['scenario']!r}: allowed values are 1, 2")
     if cfg["density"] not in DENSITIES:
         raise ConfigError(f"density={cfg['density']!r}: allowed values are {', '.join(DENSITIES)}")
+    if cfg["traffic"] not in TRAFFIC:
+        raise ConfigError(f"traffic={cfg['traffic']!r}: allowed values are {', '.join(TRAFFIC)}")
+    if "density_ranges" not in (overrides or {}):
+        cfg["density_ranges"] = copy.deepcopy(TRAFFIC[cfg["traffic"]])
+    elif cfg["traffic"] != "paper" and cfg["density_ranges"] != TRAFFIC[cfg["traffic"]]:
+        # two places for one set of counts: say which one counts rather than pick one silently
+        raise ConfigError(f"traffic={cfg['traffic']!r} and density_ranges both set the traffic "
+                          "counts: give one (traffic=paper with your density_ranges)")
     ranges = cfg["density_ranges"]
     if not isinstance(ranges, dict) or set(ranges) != set(DENSITIES):
         raise ConfigError(f"density_ranges must map each of {', '.join(DENSITIES)} to [[cav], [hv]]")
@@ -256,6 +275,14 @@ def cav_range(cfg: dict) -> list[int]:
 
 def hv_range(cfg: dict) -> list[int]:
     return list(cfg["hv_range"] or cfg["density_ranges"][cfg["density"]][1])
+
+
+def traffic_counts(overrides: dict) -> dict:
+    """What an env with ``overrides`` draws per episode, for a run's eval.json: ``{"traffic":
+    name, "cav_range": [min, max], "hv_range": [min, max]}`` (cav_range / hv_range set one by
+    one win over the traffic reading)."""
+    cfg = validate_config(overrides)
+    return {"traffic": cfg["traffic"], "cav_range": cav_range(cfg), "hv_range": hv_range(cfg)}
 
 
 def max_agents(cfg: dict) -> int:

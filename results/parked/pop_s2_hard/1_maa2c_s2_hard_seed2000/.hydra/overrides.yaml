@@ -1,6 +1,0 @@
-- experiment=paper
-- algo=maa2c
-- scenario=2
-- density=hard
-- seed=2000
-- train.progress=log

@@ -1,6 +1,0 @@
-- experiment=paper
-- algo=ldpd
-- scenario=2
-- density=hard
-- seed=0
-- train.progress=log

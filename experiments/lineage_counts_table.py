@@ -1,13 +1,17 @@
 """results/lineage_counts.md: each Table II group's final checkpoints on the 30 final seeds
 with the paper's traffic counts (their eval.json) next to the same checkpoints with MARL_CAVs'
 counts (results/lineage_counts/, made by ``experiments/lineage_counts.sh``), and the paper's
-row; mean and 95% interval over the training seeds.
+row; mean and 95% interval over the training seeds. Then the groups trained in MARL_CAVs'
+counts (``results/paper_<cell>/*_lineage_counts_seed*_population``, ``env.traffic=lineage``):
+early and late curve means, the final and 300 held-out seeds, next to the teacher on the same
+seeds (``results/lineage_counts/<cell>/expert_fast*``) and the paper's rows.
 
 Usage: .venv/bin/python experiments/lineage_counts_table.py  (from the repository root)"""
+import csv
 import json
 from pathlib import Path
 
-from ldpd.report import PAPER_T2, mean_ci
+from ldpd.report import PAPER_T1, PAPER_T2, _window_mean, mean_ci
 
 CELLS = ("s1_easy", "s1_medium", "s1_hard", "s2_easy", "s2_medium", "s2_hard")
 COUNTS = {"easy": "1-3 CAVs + 1-3 HVs", "medium": "2-4 + 2-4", "hard": "4-6 + 3-5"}
@@ -66,5 +70,54 @@ for cell in CELLS:
             f"{sum(e['avg_speed'] for e in new) / len(new):.1f} | {ref} |")
 lines += ["", "Success, collision and m/s: the paper's counts / the lineage's counts. Counts: "
           + "; ".join(f"{d}: paper {PAPER_COUNTS[d]}, lineage {COUNTS[d]}" for d in COUNTS) + "."]
+
+
+def last_window(curve, width=4000):
+    end = max(float(r["episode"]) for r in curve)
+    return _window_mean(curve, max(end - width, 0), end)
+
+
+lines += ["", "## Trained in the lineage's counts", "",
+          "Each group trained and evaluated in MARL_CAVs' counts (`env.traffic=lineage`, or the "
+          "same counts as `+env.overrides.cav_range` / `hv_range` before that key; the exact "
+          "command in each run's command.txt), paper budget, seeds 0, 2000, 2021. Mean eval "
+          "reward of the 3-episode evaluation points over episodes 0-4 000 and over the last "
+          "4 000, the final 30 seeds and 300 held-out seeds (`experiments/eval_again.py "
+          "--held-out 300`); mean ± 95% interval over the seeds. The teacher "
+          "(`driver=expert`, fast: cruise 30 m/s, time gap 0.6 s) on the same 30 and 300 seeds.",
+          "", "| cell | method (runs) | 0-4 000 | last 4 000 | final, 30 seeds | 300 held-out "
+          "seeds | success (Table I) | collision | m/s | the paper's row (reward / collision / m/s) |",
+          "|---|---|---|---|---|---|---|---|---|---|"]
+for cell in CELLS:
+    s, d = int(cell[1]), cell.split("_", 1)[1]
+    base = Path("results/lineage_counts") / cell
+    groups = {}
+    for run in sorted(Path(f"results/paper_{cell}").glob("*_lineage_counts_seed*_population")):
+        groups.setdefault(run.name.rsplit("_seed", 1)[0], []).append(run)
+    if not groups:
+        continue
+    t, th = (base / "expert_fast" / "eval.json"), (base / "expert_fast_heldout_300" / "eval.json")
+    if t.exists():
+        t = json.loads(t.read_text())
+        held = f"{json.loads(th.read_text())['reward']:.1f}" if th.exists() else "missing"
+        lines.append(f"| {cell.replace('_', ' ')} | the teacher (`driver=expert`, fast) | | | "
+                     f"{t['reward']:.1f} | {held} | {pct([t])} | {t['collision_rate']:.2f} | "
+                     f"{t['avg_speed']:.1f} | |")
+    for g, runs in groups.items():
+        evals = [json.loads((r / "eval.json").read_text()) for r in runs]
+        curves = [list(csv.DictReader((r / "metrics.csv").open())) for r in runs]
+        helds = [json.loads((r / "eval_heldout_300.json").read_text())["reward"] for r in runs
+                 if (r / "eval_heldout_300.json").exists()]
+        algo = evals[0]["algo"]
+        paper = PAPER_T2.get((d, algo), {}).get(s)
+        ref = f"{paper[0]:.2f} / {paper[1]:.2f} / {paper[2]:.2f}" if paper else ""
+        t1 = f" ({PAPER_T1[s]['Ours'][('easy', 'medium', 'hard').index(d)]}%)" if algo == "ldpd" else ""
+        lines.append(
+            f"| {cell.replace('_', ' ')} | {g.replace('_lineage_counts', '')} ({len(runs)}) | "
+            f"{fmt([_window_mean(c, 0, 4000) for c in curves])} | "
+            f"{fmt([last_window(c) for c in curves])} | **{fmt([e['reward'] for e in evals])}** | "
+            f"{fmt(helds) if len(helds) == len(runs) else 'missing'} | {pct(evals)}{t1} | "
+            f"{sum(e['collision_rate'] for e in evals) / len(evals):.2f} | "
+            f"{sum(e['avg_speed'] for e in evals) / len(evals):.1f} | {ref} |")
 Path("results/lineage_counts.md").write_text("\n".join(lines) + "\n")
 print("\n".join(lines))

@@ -1,0 +1,13 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=hard
+- seed=0
+- teaching.extra_steps=kl
+- teaching.execute=student
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- teaching.update_epochs=8
+- +env.overrides.cav_range=[4,6]
+- +env.overrides.hv_range=[3,5]
+- train.progress=log

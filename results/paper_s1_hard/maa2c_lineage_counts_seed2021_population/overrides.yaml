@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=maa2c
+- scenario=1
+- density=hard
+- seed=2021
+- +env.overrides.cav_range=[4,6]
+- +env.overrides.hv_range=[3,5]
+- train.progress=log

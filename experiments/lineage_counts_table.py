@@ -11,7 +11,7 @@ import csv
 import json
 from pathlib import Path
 
-from ldpd.report import PAPER_T1, PAPER_T2, _window_mean, mean_ci
+from ldpd.report import PAPER_T1, PAPER_T2, _last_window, _window_mean, mean_ci
 
 CELLS = ("s1_easy", "s1_medium", "s1_hard", "s2_easy", "s2_medium", "s2_hard")
 COUNTS = {"easy": "1-3 CAVs + 1-3 HVs", "medium": "2-4 + 2-4", "hard": "4-6 + 3-5"}
@@ -72,11 +72,6 @@ lines += ["", "Success, collision and m/s: the paper's counts / the lineage's co
           + "; ".join(f"{d}: paper {PAPER_COUNTS[d]}, lineage {COUNTS[d]}" for d in COUNTS) + "."]
 
 
-def last_window(curve, width=4000):
-    end = max(float(r["episode"]) for r in curve)
-    return _window_mean(curve, max(end - width, 0), end)
-
-
 lines += ["", "## Trained in the lineage's counts", "",
           "Each group trained and evaluated in MARL_CAVs' counts (`env.traffic=lineage`, or the "
           "same counts as `+env.overrides.cav_range` / `hv_range` before that key; the exact "
@@ -115,7 +110,7 @@ for cell in CELLS:
         lines.append(
             f"| {cell.replace('_', ' ')} | {g.replace('_lineage_counts', '')} ({len(runs)}) | "
             f"{fmt([_window_mean(c, 0, 4000) for c in curves])} | "
-            f"{fmt([last_window(c) for c in curves])} | **{fmt([e['reward'] for e in evals])}** | "
+            f"{fmt([_last_window(c) for c in curves])} | **{fmt([e['reward'] for e in evals])}** | "
             f"{fmt(helds) if len(helds) == len(runs) else 'missing'} | {pct(evals)}{t1} | "
             f"{sum(e['collision_rate'] for e in evals) / len(evals):.2f} | "
             f"{sum(e['avg_speed'] for e in evals) / len(evals):.1f} | {ref} |")

@@ -52,11 +52,7 @@ LDPD_DEFAULTS: dict[str, Any] = {
     # "lineage" (what MARL_CAVs' merge_env_v1 drew, fewer, see TRAFFIC). It sets density_ranges.
     "traffic": "paper",
     # (CAV range, HV range), inclusive, drawn uniformly per episode; TRAFFIC[traffic] unless set.
-    "density_ranges": {
-        "easy": [[2, 4], [2, 4]],
-        "medium": [[4, 6], [4, 6]],
-        "hard": [[6, 8], [6, 8]],
-    },
+    "density_ranges": copy.deepcopy(TRAFFIC["paper"]),
     "cav_range": None,  # overrides the density's CAV range when set, e.g. [3, 3]
     "hv_range": None,
     # Geometry (m): ramp straight, sine (converging), merge lane, after the merge.

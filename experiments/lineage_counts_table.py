@@ -4,14 +4,17 @@ counts (results/lineage_counts/, made by ``experiments/lineage_counts.sh``), and
 row; mean and 95% interval over the training seeds. Then the groups trained in MARL_CAVs'
 counts (``results/paper_<cell>/*_lineage_counts_seed*_population``, ``env.traffic=lineage``):
 early and late curve means, the final and 300 held-out seeds, next to the teacher on the same
-seeds (``results/lineage_counts/<cell>/expert_fast*``) and the paper's rows.
+seeds (``results/lineage_counts/<cell>/expert_fast*``) and the paper's rows. Last,
+``results/lineage/REPORT.md``: ``ldpd.report`` of those runs alone, with their cross-density
+evaluations and the teacher in the same counts, so the paper's tables and Fig. 4 in that
+protocol.
 
 Usage: .venv/bin/python experiments/lineage_counts_table.py  (from the repository root)"""
 import csv
 import json
 from pathlib import Path
 
-from ldpd.report import PAPER_T1, PAPER_T2, _last_window, _window_mean, mean_ci
+from ldpd.report import PAPER_T1, PAPER_T2, _last_window, _window_mean, mean_ci, report
 
 CELLS = ("s1_easy", "s1_medium", "s1_hard", "s2_easy", "s2_medium", "s2_hard")
 COUNTS = {"easy": "1-3 CAVs + 1-3 HVs", "medium": "2-4 + 2-4", "hard": "4-6 + 3-5"}
@@ -116,3 +119,10 @@ for cell in CELLS:
             f"{sum(e['avg_speed'] for e in evals) / len(evals):.1f} | {ref} |")
 Path("results/lineage_counts.md").write_text("\n".join(lines) + "\n")
 print("\n".join(lines))
+
+# the paper's tables and Fig. 4 of the runs trained in these counts: only they are given, so
+# the report's protocol is env.traffic=lineage (the teacher's eval in the same counts joins)
+lineage = sorted(Path("results").glob("paper_s*/*_lineage_counts_seed*_population"))
+lineage += sorted(Path("results").glob("paper_s*/cross/*/*_lineage_counts_seed*"))
+lineage += sorted(Path("results/lineage_counts").glob("*/expert_fast"))
+print("written", report(lineage, Path("results/lineage")))

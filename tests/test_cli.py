@@ -290,6 +290,22 @@ def test_evaluate_carries_a_checkpoints_traffic(tmp_path):
         ("paper", [2, 4], "lineage")
 
 
+def test_evaluate_on_another_density_keeps_counts_given_one_by_one_as_their_traffic(tmp_path):
+    """A run from before env.traffic, trained with MARL_CAVs' easy counts given one by one
+    (env.overrides.cav_range / hv_range = [1, 3]), evaluated on medium (Tables IV-V) draws the
+    lineage's medium counts, 2-4 + 2-4, not the paper's 4-6: its traffic is carried, and the
+    easy-only counts are neither applied there nor reported as missing."""
+    run = train(tmp_path, "counts13", "train.episodes=2", SHORT, "+env.overrides.cav_range=[1,3]",
+                "+env.overrides.hv_range=[1,3]")
+    r = cli("ldpd.evaluate", f"checkpoint={run}", SHORT, "eval.seeds=[0,20]", "density=medium",
+            f"hydra.run.dir={tmp_path / 'medium'}", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr[-3000:]
+    got = json.loads((tmp_path / "medium" / "eval.json").read_text())
+    assert (got["traffic"], got["cav_range"], got["hv_range"]) == ("lineage", [2, 4], [2, 4])
+    assert got["trained_on"]["traffic"] == "lineage"
+    assert "env_overrides_not_applied" not in got["trained_on"]
+
+
 def test_wandb_offline_logger(tmp_path):
     run_dir = tmp_path / "wb"
     r = cli("ldpd.run", "experiment=smoke", "train.episodes=3", "logger=wandb", SHORT,

@@ -113,6 +113,21 @@ def test_traffic_names_its_readings():
         validate_config({"traffic": "lineage", "density_ranges": own})
 
 
+def test_a_runs_traffic_read_from_its_config():
+    """What a run ran with (``run_env_value``): its env.traffic; before that key, counts
+    given one by one that are a reading's for the run's density are that reading; others,
+    or the same counts on another density, are the paper's with overrides."""
+    from ldpd.envs.config import run_env_value
+
+    assert run_env_value({"env": {"traffic": "lineage"}}, "traffic") == "lineage"
+    assert run_env_value({"env": {}}, "traffic") == "paper"
+    hard = {"cav_range": [4, 6], "hv_range": [3, 5]}
+    assert run_env_value({"density": "hard", "env": {"overrides": hard}}, "traffic") == "lineage"
+    assert run_env_value({"density": "easy", "env": {"overrides": hard}}, "traffic") == "paper"
+    assert run_env_value({"density": "hard", "env": {"overrides": {"cav_range": [4, 6]}}},
+                         "traffic") == "paper"
+
+
 def test_cavs_split_between_main_road_and_ramp():
     env = make(scenario=1, density="medium", cav_range=[4, 4], hv_range=[0, 0])
     env.reset(seed=3)

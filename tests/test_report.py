@@ -266,6 +266,12 @@ def test_table4_cross_density_cells_per_ldpd_variant(tmp_path):
             in text)
     assert "| ldpd[teaching.extra_steps=kl] | hard | medium | 40.00 (n=1) / 51.16 |" in text
     assert "99.00" not in text.split("## Tables IV-V")[1].split("##")[0]
+    # with only a variant's tests, the paper's rows are that variant's: no all-missing LDPD rows
+    only_kl = tmp_path / "only_kl"
+    _cross(only_kl, "h2m_kl_0", "ldpd[teaching.extra_steps=kl]", "hard", "medium", 0, 40.0, 0.2)
+    kl_table4 = report([only_kl], tmp_path / "kl").read_text().split("## Tables IV-V")[1]
+    assert "| Ours (ldpd) |" not in kl_table4.split("##")[0]
+    assert "| ldpd[teaching.extra_steps=kl] | medium | easy | missing / 69.31 |" in kl_table4
     rows = list(csv.DictReader((out / "table4.csv").open()))
     cell = [r for r in rows if r["method"] == "ldpd" and r["trained"] == "hard"
             and r["applied"] == "easy" and r["scenario"] == "1" and r["metric"] == "reward"][0]
@@ -371,3 +377,26 @@ def test_an_algorithms_own_hyperparameter_makes_a_row_of_its_own(tmp_path):
     assert "| medium | mappo | -21.00 ± " in text  # the default's seeds only: (-40-37+14)/3
     assert "| medium | mappo[algo.epochs=1] | 39.00 ± " in text
     assert "0 repeats of a run" in text  # none of the six is counted as a repeat
+
+
+def test_a_report_of_lineage_runs_only_is_in_their_protocol(tmp_path):
+    """Runs all trained with env.traffic=lineage (and the teacher evaluated in the same counts)
+    make a report in that protocol: its tables name each method by it, the paper's own row
+    stands in only at a density with no run, and the teacher in those counts is Table III's."""
+    env = {"num_envs": 8, "speed_limit": 30.0, "remove_exited": False, "traffic": "lineage"}
+    for s, r in ((0, 60.0), (2000, 70.0), (2021, 80.0)):
+        _run(tmp_path / "runs", f"maa2c_{s}", "maa2c", s, r, 0.9, env=env)
+    d = tmp_path / "runs" / "expert_fast"
+    d.mkdir()
+    (d / "eval.json").write_text(json.dumps({
+        "algo": "driver_expert", "scenario": 1, "density": "easy", "seed": 0, "reward": 79.7,
+        "success_rate": 0.97, "collision_rate": 0.03}))
+    (d / "config.yaml").write_text(yaml.safe_dump({"env": env}))
+    text = report([tmp_path / "runs"], tmp_path / "report").read_text()
+    assert "one protocol (env.traffic=lineage;" in text
+    table2 = text.split("## Table II")[1].split("## Table III")[0]
+    assert "| easy | maa2c[env.traffic=lineage] | 70.00 ± 24.84 (n=3) / 67.52 |" in table2
+    assert "| easy | maa2c |" not in table2  # the variant's row carries the paper's number
+    assert "| medium | maa2c | missing / 16.85 |" in table2
+    table3 = text.split("## Table III")[1].split("## Tables IV-V")[0]
+    assert "| 1 | Teacher (driver=expert[env.traffic=lineage]) | 97% (n=1) / 98% |" in table3

@@ -29,8 +29,8 @@ from ldpd.config import (ExperimentConfigError, algo_config, check, conf_dir, en
                          register)
 from ldpd.dilu import DiLuConfig, DiLuDriver  # noqa: E402
 from ldpd.schema import nested_config  # noqa: E402
-from ldpd.envs.config import (OBSERVATION_KEYS, RUN_ENV_KEYS, ConfigError,  # noqa: E402
-                              run_env_value, traffic_counts)
+from ldpd.envs.config import (COUNT_KEYS, OBSERVATION_KEYS, RUN_ENV_KEYS, ConfigError,  # noqa: E402
+                              counts_traffic, run_env_value, traffic_counts)
 from ldpd.evaluation import run_episodes, student_act, summarise  # noqa: E402
 from ldpd.record import RunRecorder  # noqa: E402
 from ldpd.teacher.llm import LLMSetupError  # noqa: E402
@@ -185,7 +185,11 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
                             if k in trained_over) + " (the rest at their defaults); "
                 f"evaluate it with those ({str(e).splitlines()[0]})") from None
         act = student_act(algo.actor, bool(cfg.eval.deterministic), device)
-        apart = not_carried(dict(trained_over), dict(cfg.env.overrides))
+        carried = dict(trained_over)
+        if counts_traffic(trained) not in (None, "paper") and \
+                cfg.env.traffic == counts_traffic(trained):  # its counts, as env.traffic
+            carried = {k: v for k, v in carried.items() if k not in COUNT_KEYS}
+        apart = not_carried(carried, dict(cfg.env.overrides))
         if apart:
             log.warning("checkpoint %s was trained with %s; this evaluation runs %s (add the "
                         "training's values to the command to score it in its own env)",

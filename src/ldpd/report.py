@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ldpd.envs.config import RUN_ENV_KEYS, TRAFFIC, run_env_value
+from ldpd.envs.config import COUNT_KEYS, RUN_ENV_KEYS, counts_traffic, run_env_value
 from ldpd.legacy import LEGACY, get
 
 SCENARIOS = (1, 2)
@@ -120,18 +120,6 @@ def _config(d: Path) -> dict | None:
 
 
 ENV_KEYS = tuple(f"env.{k}" for k in RUN_ENV_KEYS)
-COUNT_KEYS = ("cav_range", "hv_range")
-
-
-def _counts_as_traffic(cfg: dict) -> str | None:
-    """The ``TRAFFIC`` reading whose counts a run's ``env.overrides.cav_range`` and ``hv_range``
-    are for its density (runs before env.traffic gave MARL_CAVs' counts that way), or None."""
-    over = get(cfg, "env.overrides") or {}
-    if not all(k in over for k in COUNT_KEYS):
-        return None
-    counts = [list(over[k]) for k in COUNT_KEYS]
-    return next((name for name, by in TRAFFIC.items()
-                 if by.get(cfg.get("density")) == counts), None)
 
 
 def variant_suffix(cfg: dict, name: str) -> str:
@@ -152,8 +140,8 @@ def variant_suffix(cfg: dict, name: str) -> str:
         v = get(cfg, key)
         if v is None and key in LEGACY:
             v = LEGACY[key](cfg)
-        if key == "env.traffic" and v == default:  # the same counts given one by one
-            v = _counts_as_traffic(cfg) or v
+        if key == "env.traffic":  # also the same counts given one by one (counts_traffic)
+            v = run_env_value(cfg, "traffic")
         if key == "train.update_schedule" and get(cfg, "env.num_envs") == 1:
             continue  # with one env both schedules are one update per episode
         if v is not None and v != default:
@@ -162,7 +150,7 @@ def variant_suffix(cfg: dict, name: str) -> str:
         extra += [f"{k}={v}" for k, v in _algo_changes(cfg, name) if k not in VARIANT_KEYS]
     # any other change to the env itself (e.g. env.overrides.duration=10) is another experiment
     overrides = dict(get(cfg, "env.overrides") or {})
-    if _counts_as_traffic(cfg) not in (None, "paper"):  # named as env.traffic above
+    if counts_traffic(cfg) not in (None, "paper"):  # named as env.traffic above
         overrides = {k: v for k, v in overrides.items() if k not in COUNT_KEYS}
     extra += [f"env.{k}={overrides[k]}" for k in sorted(overrides) if k not in RUN_ENV_KEYS]
     return f"[{','.join(extra)}]" if extra else ""
@@ -349,7 +337,12 @@ def table2(runs) -> tuple[list[str], list[dict]]:
              "|---|---|" + "---|" * (len(T2_METRICS) * 2)]
     rows = []
     for d in DENSITIES:
+        # the paper's own row stands in for a method only where none of its variants has runs
+        # here (a report of one protocol names every method by it: maa2c[env.traffic=lineage])
+        shown = {r["method"].split("[")[0] for r in train if r["density"] == d}
         for m in methods:
+            if m in METHODS and m in shown and not _select(train, method=m, density=d):
+                continue
             cells = []
             for key, _ in T2_METRICS:
                 for s in SCENARIOS:
@@ -459,7 +452,8 @@ def table4(runs) -> tuple[list[str], list[dict]]:
     rows = []
     cross = [r for r in runs if r["kind"] == "eval" and "trained_on" in r["eval"]
              and r["method"].split("[")[0] == "ldpd"]
-    methods = sorted({r["method"] for r in cross} | {"ldpd"}, key=lambda m: (m != "ldpd", m))
+    # the paper's rows alone (all missing) only where no variant has a cross-density test
+    methods = sorted({r["method"] for r in cross} or {"ldpd"}, key=lambda m: (m != "ldpd", m))
     for method in methods:
         for (orig, applied), paper in PAPER_T4.items():
             cells = []

@@ -155,16 +155,35 @@ def _range(key: str, v: Any) -> None:
 RUN_ENV_KEYS = ("speed_limit", "remove_exited", "traffic")
 
 
+#: the ``env.overrides`` keys that set a run's traffic counts one by one
+COUNT_KEYS = ("cav_range", "hv_range")
+
+
+def counts_traffic(run_cfg: dict) -> str | None:
+    """The ``TRAFFIC`` reading whose counts a run's ``env.overrides.cav_range`` and ``hv_range``
+    are for its density (runs before ``env.traffic`` gave MARL_CAVs' counts that way), or None."""
+    over = (run_cfg.get("env") or {}).get("overrides") or {}
+    if not all(k in over for k in COUNT_KEYS):
+        return None
+    counts = [list(over[k]) for k in COUNT_KEYS]
+    return next((name for name, by in TRAFFIC.items()
+                 if by.get(run_cfg.get("density")) == counts), None)
+
+
 def run_env_value(run_cfg: dict, key: str):
     """What a run's config (a plain dict: config.yaml, a checkpoint's) ran the env with for one
     of ``RUN_ENV_KEYS``: its ``env.KEY``; a config from before that key had its
-    ``env.overrides.KEY`` or the env's default (``LDPD_DEFAULTS``)."""
+    ``env.overrides.KEY`` or the env's default (``LDPD_DEFAULTS``). For ``traffic``: the reading
+    its counts given one by one are (``counts_traffic``), so that a checkpoint evaluated on
+    another density draws that reading's counts there, not the paper's."""
     if key not in RUN_ENV_KEYS:
         raise KeyError(f"{key!r}: run-level env keys are {', '.join(RUN_ENV_KEYS)}")
     env = run_cfg.get("env") or {}
     v = env.get(key)
     if v is None:
         v = (env.get("overrides") or {}).get(key, LDPD_DEFAULTS[key])
+    if key == "traffic" and v == "paper":
+        v = counts_traffic(run_cfg) or v
     return type(LDPD_DEFAULTS[key])(v)
 
 

@@ -1,0 +1,3 @@
+- checkpoint=results/paper_s1_medium/ldpd_kl_student_fast_expert_update8_lineage_counts_seed2021_population
+- density=easy
+- record.enabled=false

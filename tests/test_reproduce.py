@@ -56,11 +56,14 @@ def test_smoke_reproduction_runs_skips_and_reports(tmp_path):
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)
     assert r.returncode == 0, r.stderr[-3000:]
     report = (out / "REPORT.md").read_text()
-    # the smoke budget's teaching length, env count and the LDPD overrides name the row; the
-    # paper's row is missing; the overrides' teacher has a Table III row of its own
+    # the smoke budget's teaching length, env count and the LDPD overrides name the row, which
+    # carries the paper's number (no all-missing paper row beside it; on medium, with no run,
+    # the paper's row stands alone); the overrides' teacher has a Table III row of its own
     assert "| easy | ldpd[teaching.episodes=3,env.num_envs=2,teacher.expert.time_gap=0.6] | " in report
     assert "| 1 | Teacher (driver=expert[teacher.expert.time_gap=0.6]) | 100% (n=1) / 98% |" in report
-    assert "(n=1) / 80.44" in report and "| easy | Ours (ldpd) | missing / 80.44" in report
+    table2 = report.split("## Table II")[1].split("## Table III")[0]
+    assert "(n=1) / 80.44" in table2 and "| easy | Ours (ldpd) |" not in table2
+    assert "| medium | Ours (ldpd) | missing / 56.91" in table2
     assert "| 1 | Teacher (driver=expert) | " in report and "missing / 82%" in report
     assert (out / "fig4_reward.png").exists() and (out / "commands.txt").exists()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600, cwd=tmp_path)

@@ -185,9 +185,8 @@ def evaluate(cfg: DictConfig, run_dir: str) -> dict:
                             if k in trained_over) + " (the rest at their defaults); "
                 f"evaluate it with those ({str(e).splitlines()[0]})") from None
         act = student_act(algo.actor, bool(cfg.eval.deterministic), device)
-        carried = dict(trained_over)
-        if counts_traffic(trained) not in (None, "paper") and \
-                cfg.env.traffic == counts_traffic(trained):  # its counts, as env.traffic
+        carried, reading = dict(trained_over), counts_traffic(trained)
+        if reading not in (None, "paper") and cfg.env.traffic == reading:  # as env.traffic
             carried = {k: v for k, v in carried.items() if k not in COUNT_KEYS}
         apart = not_carried(carried, dict(cfg.env.overrides))
         if apart:

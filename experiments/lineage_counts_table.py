@@ -117,6 +117,40 @@ for cell in CELLS:
             f"{fmt(helds) if len(helds) == len(runs) else 'missing'} | {pct(evals)}{t1} | "
             f"{sum(e['collision_rate'] for e in evals) / len(evals):.2f} | "
             f"{sum(e['avg_speed'] for e in evals) / len(evals):.1f} | {ref} |")
+
+# More training seeds (1000, 3000, 4000) beside a group's 0 / 2000 / 2021, where a cell's order
+# rests on one seed: groups ``*_lineage_counts_more_seed*_population``; kept out of the tables
+# above and of results/lineage/REPORT.md, whose protocol is the paper's three seeds.
+more_rows = []
+for cell in CELLS:
+    groups = {}
+    for run in sorted(Path(f"results/paper_{cell}").glob("*_lineage_counts_more_seed*_population")):
+        groups.setdefault(run.name.rsplit("_more_seed", 1)[0], []).append(run)
+    for g, extra in groups.items():
+        base_runs = sorted(Path(f"results/paper_{cell}").glob(f"{g}_seed*_population"))
+        for label, runs in (("0 / 2000 / 2021", base_runs), ("1000 / 3000 / 4000", extra),
+                            ("all six", base_runs + extra)):
+            evals = [json.loads((r / "eval.json").read_text()) for r in runs]
+            curves = [list(csv.DictReader((r / "metrics.csv").open())) for r in runs]
+            helds = [json.loads((r / "eval_heldout_300.json").read_text()) for r in runs
+                     if (r / "eval_heldout_300.json").exists()]
+            held = (f"{fmt([h['reward'] for h in helds])} ({pct(helds)}, "
+                    f"{sum(h['collision_rate'] for h in helds) / len(helds):.3f})"
+                    if len(helds) == len(runs) else "missing")
+            per_seed = " / ".join(f"{e['reward']:.1f}" for e in evals)
+            more_rows.append(
+                f"| {cell.replace('_', ' ')} | {g.replace('_lineage_counts', '')} | {label} | "
+                f"{fmt([_window_mean(c, 0, 4000) for c in curves])} | "
+                f"**{fmt([e['reward'] for e in evals])}** ({per_seed}) | {held} |")
+if more_rows:
+    lines += ["", "## More training seeds", "",
+              "Where a cell's order rests on one training seed, the same command with the seeds "
+              "1000, 3000, 4000 (`SEEDS=1000,3000,4000`; groups `*_lineage_counts_more_seed*`), "
+              "next to the table's 0 / 2000 / 2021 and all six together. The protocol (the tables "
+              "above, results/lineage/REPORT.md) stays the paper's three seeds. Mean ± 95% "
+              "interval over the training seeds; held-out: 300 seeds (success, collision rate).",
+              "", "| cell | method | training seeds | 0-4 000 | final, 30 seeds (per seed) | "
+              "300 held-out seeds |", "|---|---|---|---|---|---|", *more_rows]
 Path("results/lineage_counts.md").write_text("\n".join(lines) + "\n")
 print("\n".join(lines))
 

@@ -22,7 +22,7 @@ lines = [f"# Final checkpoints on {N} held-out seeds", "",
          "How much of a final figure is its 30 seeds' draw: each run's final checkpoint scored "
          f"again, as in its eval.json (sampled actions), on {N} seeds no training, interval or final "
          "evaluation uses (200 000, 200 020, ...). Mean ± 95% interval over the 3 training seeds "
-         "(0, 2000, 2021); success and speed: means.", "",
+         "(0, 2000, 2021; a `_more` group's: 1000, 3000, 4000); success and speed: means.", "",
          "```", f"python3 experiments/eval_again.py --held-out {N} results/paper_<cell>/<group>_seed{{0,2000,2021}}_population",
          f".venv/bin/python experiments/heldout_table.py {N}", "```", "",
          "| cell | runs | reward, 30 final seeds | reward, held-out | success (final / held-out) | m/s (final / held-out) |",

@@ -7,7 +7,8 @@ early and late curve means, the final and 300 held-out seeds, next to the teache
 seeds (``results/lineage_counts/<cell>/expert_fast*``) and the paper's rows. Last,
 ``results/lineage/REPORT.md``: ``ldpd.report`` of those runs alone, with their cross-density
 evaluations and the teacher in the same counts, so the paper's tables and Fig. 4 in that
-protocol.
+protocol; and ``results/lineage/more_seeds/REPORT.md``, the same for the cells where three more
+training seeds were trained (``*_lineage_counts_more_seed*``), six seeds a method.
 
 Usage: .venv/bin/python experiments/lineage_counts_table.py  (from the repository root)"""
 import csv
@@ -160,3 +161,12 @@ lineage = sorted(Path("results").glob("paper_s*/*_lineage_counts_seed*_populatio
 lineage += sorted(Path("results").glob("paper_s*/cross/*/*_lineage_counts_seed*"))
 lineage += sorted(Path("results/lineage_counts").glob("*/expert_fast"))
 print("written", report(lineage, Path("results/lineage")))
+
+# the same, six training seeds, for the cells where three more were trained (the section "More
+# training seeds" above): the paper's tables and Fig. 4 of those cells' runs, n = 6
+more = sorted(Path("results").glob("paper_s*/*_lineage_counts_more_seed*_population"))
+if more:
+    cells = sorted({r.parent.name.removeprefix("paper_") for r in more})
+    six = [r for r in lineage if r.parent.name.removeprefix("paper_") in cells
+           or r.name == "expert_fast" and r.parent.name in cells]
+    print("written", report(six + more, Path("results/lineage/more_seeds")))

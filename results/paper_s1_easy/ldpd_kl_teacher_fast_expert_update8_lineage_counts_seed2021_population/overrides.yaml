@@ -1,0 +1,12 @@
+- experiment=paper
+- algo=ldpd
+- scenario=1
+- density=easy
+- seed=2021
+- teaching.extra_steps=kl
+- teaching.execute=teacher
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- teaching.update_epochs=8
+- env.traffic=lineage
+- train.progress=log

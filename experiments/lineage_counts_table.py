@@ -27,6 +27,15 @@ def fmt(values) -> str:
     return f"{m:.1f} ± {ci:.1f}" if n > 1 else f"{m:.1f}"
 
 
+def read_runs(runs) -> tuple[list, list, list]:
+    """Each run's eval.json, metrics.csv rows and 300-seed held-out eval (those that have one)."""
+    evals = [json.loads((r / "eval.json").read_text()) for r in runs]
+    curves = [list(csv.DictReader((r / "metrics.csv").open())) for r in runs]
+    helds = [json.loads((r / "eval_heldout_300.json").read_text()) for r in runs
+             if (r / "eval_heldout_300.json").exists()]
+    return evals, curves, helds
+
+
 def pct(evals, key="success_rate") -> str:
     return f"{100 * sum(e[key] for e in evals) / len(evals):.0f}%"
 
@@ -103,10 +112,8 @@ for cell in CELLS:
                      f"{t['reward']:.1f} | {held} | {pct([t])} | {t['collision_rate']:.2f} | "
                      f"{t['avg_speed']:.1f} | |")
     for g, runs in groups.items():
-        evals = [json.loads((r / "eval.json").read_text()) for r in runs]
-        curves = [list(csv.DictReader((r / "metrics.csv").open())) for r in runs]
-        helds = [json.loads((r / "eval_heldout_300.json").read_text())["reward"] for r in runs
-                 if (r / "eval_heldout_300.json").exists()]
+        evals, curves, helds = read_runs(runs)
+        helds = [h["reward"] for h in helds]
         algo = evals[0]["algo"]
         paper = PAPER_T2.get((d, algo), {}).get(s)
         ref = f"{paper[0]:.2f} / {paper[1]:.2f} / {paper[2]:.2f}" if paper else ""
@@ -129,12 +136,10 @@ for cell in CELLS:
         groups.setdefault(run.name.rsplit("_more_seed", 1)[0], []).append(run)
     for g, extra in groups.items():
         base_runs = sorted(Path(f"results/paper_{cell}").glob(f"{g}_seed*_population"))
-        for label, runs in (("0 / 2000 / 2021", base_runs), ("1000 / 3000 / 4000", extra),
-                            ("all six", base_runs + extra)):
-            evals = [json.loads((r / "eval.json").read_text()) for r in runs]
-            curves = [list(csv.DictReader((r / "metrics.csv").open())) for r in runs]
-            helds = [json.loads((r / "eval_heldout_300.json").read_text()) for r in runs
-                     if (r / "eval_heldout_300.json").exists()]
+        for part, runs in ((None, base_runs), (None, extra), ("all", base_runs + extra)):
+            evals, curves, helds = read_runs(runs)
+            # the seeds as the runs say, not as the commands meant
+            label = (f"all {len(runs)}" if part else " / ".join(str(e["seed"]) for e in evals))
             held = (f"{fmt([h['reward'] for h in helds])} ({pct(helds)}, "
                     f"{sum(h['collision_rate'] for h in helds) / len(helds):.3f})"
                     if len(helds) == len(runs) else "missing")
@@ -166,7 +171,8 @@ print("written", report(lineage, Path("results/lineage")))
 # training seeds" above): the paper's tables and Fig. 4 of those cells' runs, n = 6
 more = sorted(Path("results").glob("paper_s*/*_lineage_counts_more_seed*_population"))
 if more:
-    cells = sorted({r.parent.name.removeprefix("paper_") for r in more})
-    six = [r for r in lineage if r.parent.name.removeprefix("paper_") in cells
+    cells = {r.parent.name.removeprefix("paper_") for r in more}
+    with_more = {(r.parent, r.name.rsplit("_more_seed", 1)[0]) for r in more}
+    six = [r for r in lineage if (r.parent, r.name.rsplit("_seed", 1)[0]) in with_more
            or r.name == "expert_fast" and r.parent.name in cells]
     print("written", report(six + more, Path("results/lineage/more_seeds")))

@@ -1,0 +1,12 @@
+- experiment=paper
+- algo=ldpd
+- scenario=2
+- density=hard
+- seed=3000
+- teaching.extra_steps=kl
+- teaching.execute=student
+- teacher.expert.cruise_speed=30
+- teacher.expert.time_gap=0.6
+- teaching.update_epochs=8
+- env.traffic=lineage
+- train.progress=log

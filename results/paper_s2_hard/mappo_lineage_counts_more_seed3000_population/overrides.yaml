@@ -1,0 +1,7 @@
+- experiment=paper
+- algo=mappo
+- scenario=2
+- density=hard
+- seed=3000
+- env.traffic=lineage
+- train.progress=log

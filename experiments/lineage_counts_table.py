@@ -4,7 +4,9 @@ counts (results/lineage_counts/, made by ``experiments/lineage_counts.sh``), and
 row; mean and 95% interval over the training seeds. Then the groups trained in MARL_CAVs'
 counts (``results/paper_<cell>/*_lineage_counts_seed*_population``, ``env.traffic=lineage``):
 early and late curve means, the final and 300 held-out seeds, next to the teacher on the same
-seeds (``results/lineage_counts/<cell>/expert_fast*``) and the paper's rows. Last,
+seeds (``results/lineage_counts/<cell>/expert_fast*``) and the paper's rows; where three more
+training seeds were trained, the six together; and where each group's curves fall at the end
+(its best 2 000-episode window against its last). Last,
 ``results/lineage/REPORT.md``: ``ldpd.report`` of those runs alone, with their cross-density
 evaluations and the teacher in the same counts, so the paper's tables and Fig. 4 in that
 protocol; and ``results/lineage/more_seeds/REPORT.md``, the same for the cells where three more
@@ -34,6 +36,14 @@ def read_runs(runs) -> tuple[list, list, list]:
     helds = [json.loads((r / "eval_heldout_300.json").read_text()) for r in runs
              if (r / "eval_heldout_300.json").exists()]
     return evals, curves, helds
+
+
+def groups_of(cell: str, pattern: str, cut: str) -> dict[str, list]:
+    """The cell's run directories matching ``pattern``, grouped by the name before ``cut``."""
+    groups: dict[str, list] = {}
+    for run in sorted(Path(f"results/paper_{cell}").glob(pattern)):
+        groups.setdefault(run.name.rsplit(cut, 1)[0], []).append(run)
+    return groups
 
 
 def pct(evals, key="success_rate") -> str:
@@ -99,9 +109,7 @@ lines += ["", "## Trained in the lineage's counts", "",
 for cell in CELLS:
     s, d = int(cell[1]), cell.split("_", 1)[1]
     base = Path("results/lineage_counts") / cell
-    groups = {}
-    for run in sorted(Path(f"results/paper_{cell}").glob("*_lineage_counts_seed*_population")):
-        groups.setdefault(run.name.rsplit("_seed", 1)[0], []).append(run)
+    groups = groups_of(cell, "*_lineage_counts_seed*_population", "_seed")
     if not groups:
         continue
     t, th = (base / "expert_fast" / "eval.json"), (base / "expert_fast_heldout_300" / "eval.json")
@@ -131,10 +139,7 @@ for cell in CELLS:
 # above and of results/lineage/REPORT.md, whose protocol is the paper's three seeds.
 more_rows = []
 for cell in CELLS:
-    groups = {}
-    for run in sorted(Path(f"results/paper_{cell}").glob("*_lineage_counts_more_seed*_population")):
-        groups.setdefault(run.name.rsplit("_more_seed", 1)[0], []).append(run)
-    for g, extra in groups.items():
+    for g, extra in groups_of(cell, "*_lineage_counts_more_seed*_population", "_more_seed").items():
         base_runs = sorted(Path(f"results/paper_{cell}").glob(f"{g}_seed*_population"))
         for part, runs in ((None, base_runs), (None, extra), ("all", base_runs + extra)):
             evals, curves, helds = read_runs(runs)
@@ -163,10 +168,7 @@ if more_rows:
 WIDTH, END = 2000, 20000
 drop_rows = []
 for cell in CELLS:
-    groups = {}
-    for run in sorted(Path(f"results/paper_{cell}").glob("*_lineage_counts*_seed*_population")):
-        groups.setdefault(run.name.split("_lineage_counts", 1)[0], []).append(run)
-    for g, runs in groups.items():
+    for g, runs in groups_of(cell, "*_lineage_counts*_seed*_population", "_lineage_counts").items():
         runs.sort(key=lambda r: int(r.name.rsplit("_seed", 1)[1].split("_")[0]))  # seed order
         _, curves, _ = read_runs(runs)
         wins = [[_window_mean(c, lo, lo + WIDTH) for lo in range(0, END, WIDTH)] for c in curves]

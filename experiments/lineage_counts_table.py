@@ -165,17 +165,20 @@ if more_rows:
 # Where the curves fall at the end: the last 2 000 episodes against a run's best 2 000 (10
 # evaluation points each), every seed trained in these counts. A final checkpoint is a snapshot
 # of the curve's end, so a method that peaks and then falls ends under its best (MAPPO, s1 hard)
-WIDTH, END = 2000, 20000
+WIDTH = 2000
 drop_rows = []
 for cell in CELLS:
     for g, runs in groups_of(cell, "*_lineage_counts*_seed*_population", "_lineage_counts").items():
-        runs.sort(key=lambda r: int(r.name.rsplit("_seed", 1)[1].split("_")[0]))  # seed order
-        _, curves, _ = read_runs(runs)
-        wins = [[_window_mean(c, lo, lo + WIDTH) for lo in range(0, END, WIDTH)] for c in curves]
-        peak, last = [max(w) for w in wins], [w[-1] for w in wins]
+        evals, curves, _ = read_runs(runs)
+        curves = [c for _, c in sorted(zip((e["seed"] for e in evals), curves), key=lambda p: p[0])]
+        # windows counted back from each curve's last point (the final checkpoint's episode)
+        ends = [max(float(row["episode"]) for row in c) for c in curves]
+        wins = [[_window_mean(c, e - (k + 1) * WIDTH, e - k * WIDTH)
+                 for k in range(max(1, int(e // WIDTH)))] for c, e in zip(curves, ends)]
+        peak, last = [max(w) for w in wins], [w[0] for w in wins]
         drops = [p - q for p, q in zip(peak, last)]
-        ent = [(_window_mean(c, 0, WIDTH, "entropy"), _window_mean(c, END - WIDTH, END, "entropy"))
-               for c in curves]
+        ent = [(_window_mean(c, 0, WIDTH, "entropy"), _window_mean(c, e - WIDTH, e, "entropy"))
+               for c, e in zip(curves, ends)]
         drop_rows.append(
             f"| {cell.replace('_', ' ')} | {g} ({len(runs)}) | {fmt(peak)} | {fmt(last)} | "
             f"{' / '.join(f'{x:.0f}' for x in drops)} | {sum(x > 20 for x in drops)} | "
@@ -183,11 +186,11 @@ for cell in CELLS:
 lines += ["", "## Where the curves fall at the end", "",
           "Every run trained in these counts (the table's seeds and the more ones): the mean eval "
           "reward of its best 2 000-episode window (10 evaluation points, 30 episodes) against "
-          "its last one (episodes 18 000-20 000, where the final checkpoint comes from), the "
+          "its last one (the 2 000 episodes up to the final checkpoint), the "
           "fall per seed, how many seeds fall by more than 20, and the policy's entropy in the "
           "first and last windows. A fall is noise below ~10 (a window is 30 episodes).", "",
-          "| cell | method (runs) | best window | last window | fall per seed (in seed order) | falls > 20 | "
-          "entropy, first -> last window |", "|---|---|---|---|---|---|---|", *drop_rows]
+          "| cell | method (runs) | best window | last window | fall per seed (in seed order) | "
+          "falls > 20 | entropy, first -> last window |", "|---|---|---|---|---|---|---|", *drop_rows]
 Path("results/lineage_counts.md").write_text("\n".join(lines) + "\n")
 print("\n".join(lines))
 

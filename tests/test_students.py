@@ -54,7 +54,7 @@ def test_loss_ignores_dead_slots(name, batch):
     algo = build(name)
     td = prepare_batch(batch.clone(), 0.05)
     with torch.no_grad():
-        algo.gae(td)
+        algo.advantage(td)
     before = loss_of(algo, td)
     dead = ~td["agents", "alive"]
     poked = td.clone()
@@ -218,12 +218,15 @@ def test_lambda_floor_until_decays_the_floor_to_zero():
 
 # ------------------------------------------------------------------ diagnostics (CleanRL's)
 def record_policy_diagnostics(algo):
-    """Wrap ``policy_diagnostics`` to keep every minibatch's values (and the parameters it saw)."""
+    """Wrap ``policy_diagnostics`` to keep every minibatch's values. ``update`` hands it the
+    logits of the step's own forward; they must give exactly what a forward of the actor
+    before the step gives."""
     seen = []
     inner = algo.policy_diagnostics
 
-    def spy(mb):
-        out = inner(mb)
+    def spy(mb, logits=None):
+        out = inner(mb, logits)
+        assert logits is not None and out == inner(mb)  # bit for bit, not approximately
         seen.append(out)
         return out
 
@@ -296,12 +299,43 @@ def test_explained_variance_on_a_constructed_batch():
     assert explained_variance(value, target, torch.zeros_like(alive)) is None
 
 
+def test_critic_values_in_one_pass_are_torchrl_gaes_bit_for_bit():
+    """``Algorithm.advantage`` runs the critic once over the batch (and again only on the steps
+    whose next inputs are not the following step's: episode ends, the last step) and gives
+    what TorchRL's GAE gives with the critic as its value network (two full passes): values,
+    next values, advantages and value targets equal bit for bit, across episode ends."""
+    from torchrl.collectors import Collector
+    from torchrl.objectives.value import MultiAgentGAE
+
+    from ldpd.students.algorithms import LOSS_KEYS
+
+    env = make_env(1, "hard", num_envs=2, seed=3, backend="batched")
+    shape = tuple(env.observation_spec["state"].shape[-2:])
+    algo = build("maa2c", state_shape=shape)
+    torch.manual_seed(0)
+    col = Collector(env, algo.actor, frames_per_batch=200, total_frames=200,
+                    auto_register_policy_transforms=False)
+    raw = next(iter(col))
+    col.shutdown()
+    assert raw.shape == (2, 100) and int(raw["next", "done"].sum()) >= 2  # episodes end inside
+    ref, new = prepare_batch(raw.clone(), 0.05), prepare_batch(raw.clone(), 0.05)
+    gae = MultiAgentGAE(gamma=0.99, lmbda=0.95, value_network=algo.critic, average_gae=False)
+    gae.set_keys(**{k: LOSS_KEYS[k] for k in ("value", "reward", "done", "terminated",
+                                               "advantage", "value_target")})
+    with torch.no_grad():
+        gae(ref)
+    algo.advantage(new)
+    for key in (LOSS_KEYS["value"], ("next", *LOSS_KEYS["value"]), LOSS_KEYS["advantage"],
+                LOSS_KEYS["value_target"]):
+        assert torch.equal(new[key], ref[key]), key
+
+
 def test_explained_variance_uses_the_values_before_the_update(batch):
     algo = build("maa2c")
     ref = prepare_batch(batch.clone(), 0.05)
     with torch.no_grad():
         v = algo.critic(ref.clone())["agents", "state_value"]  # the critic before any step
-        algo.gae(ref)
+        algo.advantage(ref)
     alive = ref["agents", "alive"]
     y = ref["agents", "value_target"].squeeze(-1)[alive].double().numpy()
     vv = v.squeeze(-1)[alive].double().numpy()

@@ -17,6 +17,8 @@ the value targets. All over alive slots only.
 
 from __future__ import annotations
 
+from contextlib import contextmanager
+
 import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict import TensorDictBase
@@ -30,7 +32,7 @@ from ldpd.vocab import REGIONAL_REWARD
 from .config import ALGORITHMS, algo_config, algo_schema
 from .distill import kl_to_teacher
 from .kfac import KFACOptimizer
-from .networks import ACTOR_KEYS
+from .networks import ACTOR_KEYS, actor_network
 
 LOSS_KEYS = dict(
     action=ACTOR_KEYS["action"],
@@ -99,7 +101,8 @@ class Algorithm:
         self.loss_module = self.make_loss()
         self.loss_module.set_keys(**LOSS_KEYS)
         self.loss_module.loss_mask_key = ALIVE  # dead or padded slots never reach a loss
-        self.gae = MultiAgentGAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic,
+        # value_network=None: the values come from ``critic_values`` (one pass, not two)
+        self.gae = MultiAgentGAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=None,
                                  average_gae=False)
         self.gae.set_keys(**{k: v for k, v in LOSS_KEYS.items()
                              if k in ("value", "reward", "done", "terminated", "advantage",
@@ -137,7 +140,7 @@ class Algorithm:
         ``kl_weight * KL`` (teaching.extra_steps=kl: they distil, the RL objective keeps n)."""
         batch = prepare_batch(batch, self.cfg.reward_scale, str(self.cfg.reward_type))
         with torch.no_grad():
-            self.gae(batch)  # writes the critic's values at collection time, before any step
+            self.advantage(batch)  # the critic's values at collection time, before any step
             if self.cfg.normalize_advantage:  # over alive slots only: padding must not shift it
                 adv = batch.get(LOSS_KEYS["advantage"])
                 alive = batch.get(ALIVE).unsqueeze(-1)
@@ -152,17 +155,19 @@ class Algorithm:
             perm = torch.randperm(flat.shape[0])
             for idx in perm.chunk(minibatches or self.cfg.minibatches):
                 mb = flat[idx]
-                for k, v in self.policy_diagnostics(mb).items():  # before this step
-                    logs.setdefault(k, []).append(v)
                 distil = kl_only_after is not None and step >= kl_only_after and kl_weight > 0
                 step += 1
                 if distil:  # the actor's KL to the teacher, nothing else
-                    kl = kl_to_teacher(self.actor, mb)
+                    with self._logits_seen() as seen:
+                        kl = kl_to_teacher(self.actor, mb)
+                    self._log_diagnostics(logs, mb, seen)
                     if kl is not None:  # None: no valid label here (fallbacks, late labels)
                         self.optimise(mb, kl_weight * kl)
                         logs.setdefault("loss_kl_teacher", []).append(float(kl.detach()))
                     continue
-                out = self.loss_module(mb)
+                with self._logits_seen() as seen:
+                    out = self.loss_module(mb)
+                self._log_diagnostics(logs, mb, seen)  # before this step
                 loss = out["loss_objective"] + out["loss_critic"]
                 if "loss_entropy" in out.keys():
                     loss = loss + out["loss_entropy"]
@@ -183,15 +188,79 @@ class Algorithm:
         return logs_out
 
     @torch.no_grad()
-    def policy_diagnostics(self, mb: TensorDictBase) -> dict[str, float]:
+    def advantage(self, batch: TensorDictBase) -> TensorDictBase:
+        """GAE's advantages and value targets, from ``critic_values``."""
+        self.critic_values(batch)
+        return self.gae(batch)
+
+    @torch.no_grad()
+    def critic_values(self, batch: TensorDictBase) -> TensorDictBase:
+        """The critic's values of every step and of every step's next inputs, written where
+        GAE reads them. One pass over the batch, not two (TorchRL's GAE with a value network
+        evaluates root and next in full): a step's next inputs are the following step's own
+        wherever the episode goes on (the collector copies them over), so only the steps whose
+        next inputs differ from the following step's (an episode's end, the batch's last step)
+        get a pass of their own, ~2% of the rows. The values are the same, row for row."""
+        keys, vkey = self.critic.in_keys, LOSS_KEYS["value"]
+        names = [n for n in batch.names]
+        t_dim = names.index("time") if "time" in names else batch.ndim - 1
+        if t_dim != batch.ndim - 1:
+            raise ValueError(f"critic_values: the batch's time dimension must be its last "
+                             f"(batch names {names})")
+        nxt = batch.get("next")
+        value = self.critic(batch.select(*keys)).get(vkey)
+        T = batch.shape[-1]
+        following = torch.zeros(batch.shape, dtype=torch.bool)  # next inputs == step t+1's
+        if T > 1:
+            same = torch.ones(batch.shape[:-1] + (T - 1,), dtype=torch.bool)
+            for k in keys:
+                a, b = nxt.get(k).narrow(t_dim, 0, T - 1), batch.get(k).narrow(t_dim, 1, T - 1)
+                same &= (a == b).reshape(*same.shape, -1).all(-1)
+            following.narrow(t_dim, 0, T - 1).copy_(same)
+        next_value = torch.empty_like(value)
+        next_value.narrow(t_dim, 0, T - 1).copy_(value.narrow(t_dim, 1, T - 1))
+        own = ~following
+        next_value[own] = self.critic(nxt.select(*keys)[own]).get(vkey)
+        batch.set(vkey, value)
+        nxt.set(vkey, next_value)
+        return batch
+
+    @contextmanager
+    def _logits_seen(self):
+        """The actor network's first output inside the block (the loss's own forward of the
+        minibatch, before its step), so the diagnostics need no forward of their own."""
+        seen: list[torch.Tensor] = []
+        net = actor_network(self.actor)
+        handle = net.register_forward_hook(
+            lambda m, i, o: seen.append(o.detach()) if not seen else None) if net else None
+        try:
+            yield seen
+        finally:
+            if handle is not None:
+                handle.remove()
+
+    def _log_diagnostics(self, logs: dict, mb: TensorDictBase, seen: list) -> None:
+        for k, v in self.policy_diagnostics(mb, seen[0] if seen else None).items():
+            logs.setdefault(k, []).append(v)
+
+    @torch.no_grad()
+    def policy_diagnostics(self, mb: TensorDictBase,
+                           logits: torch.Tensor | None = None) -> dict[str, float]:
         """CleanRL's approx_kl (the k3 estimator, ``(ratio - 1) - log ratio``) and, where the
         algorithm clips, clipfrac (``|ratio - 1| > clip_epsilon``), for one minibatch before its
         optimiser step: ``ratio`` is the current policy's probability of the stored action over
-        the collection-time one. Alive slots only; {} if the minibatch has none."""
+        the collection-time one. ``logits``: the current policy's on ``mb`` (from the step's
+        own forward), else the actor runs. Alive slots only; {} if the minibatch has none."""
         alive = mb.get(ALIVE)
         if not alive.any():
             return {}
-        new_logp = self.actor.get_dist(mb.clone(False)).log_prob(mb.get(ACTOR_KEYS["action"]))
+        if logits is None:
+            dist = self.actor.get_dist(mb.clone(False))
+        else:  # the actor's own distribution over these logits (its mask from mb)
+            dist = self.actor.module[-1].get_dist(
+                mb.select(*self.actor.module[-1].in_keys, strict=False)
+                  .set(ACTOR_KEYS["logits"], logits))
+        new_logp = dist.log_prob(mb.get(ACTOR_KEYS["action"]))
         logratio = (new_logp - mb.get(ACTOR_KEYS["log_prob"]))[alive]
         ratio = logratio.exp()
         out = {"approx_kl": float(((ratio - 1) - logratio).mean())}

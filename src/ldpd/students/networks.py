@@ -75,6 +75,15 @@ def masks_actions(actor) -> bool:
     return getattr(last, "distribution_class", MaskedCategorical) is not UnmaskedCategorical
 
 
+def actor_network(actor) -> nn.Module | None:
+    """The network that computes a student actor's logits (``make_actor``'s ``ActorNet``), or
+    None for another kind of policy."""
+    if isinstance(actor, ProbabilisticActor):
+        net = getattr(actor.module[0], "module", None)
+        return net if isinstance(net, nn.Module) else None
+    return None
+
+
 def make_actor(obs_shape, n_actions: int, hidden: list[int],
                masked: bool = True) -> ProbabilisticActor:
     net = TensorDictModule(ActorNet(obs_shape, n_actions, hidden), in_keys=[ACTOR_KEYS["obs"]],

@@ -166,23 +166,35 @@ if more_rows:
 # evaluation points each), every seed trained in these counts. A final checkpoint is a snapshot
 # of the curve's end, so a method that peaks and then falls ends under its best (MAPPO, s1 hard)
 WIDTH = 2000
+
+
+def fall_stats(runs):
+    """Per seed (in seed order): the best 2 000-episode window's mean eval reward, the last
+    one's, the fall between them, and the entropy (first window, last window). Windows are
+    counted back from each curve's last point (the final checkpoint's episode)."""
+    evals, curves, _ = read_runs(runs)
+    curves = [c for _, c in sorted(zip((e["seed"] for e in evals), curves), key=lambda p: p[0])]
+    ends = [max(float(row["episode"]) for row in c) for c in curves]
+    wins = [[_window_mean(c, e - (k + 1) * WIDTH, e - k * WIDTH)
+             for k in range(max(1, int(e // WIDTH)))] for c, e in zip(curves, ends)]
+    peak, last = [max(w) for w in wins], [w[0] for w in wins]
+    ent = [(_window_mean(c, 0, WIDTH, "entropy"), _window_mean(c, e - WIDTH, e, "entropy"))
+           for c, e in zip(curves, ends)]
+    return peak, last, [p - q for p, q in zip(peak, last)], ent
+
+
+def entropy_span(ent) -> str:
+    return f"{sum(e[0] for e in ent) / len(ent):.2f} -> {sum(e[1] for e in ent) / len(ent):.2f}"
+
+
 drop_rows = []
 for cell in CELLS:
     for g, runs in groups_of(cell, "*_lineage_counts*_seed*_population", "_lineage_counts").items():
-        evals, curves, _ = read_runs(runs)
-        curves = [c for _, c in sorted(zip((e["seed"] for e in evals), curves), key=lambda p: p[0])]
-        # windows counted back from each curve's last point (the final checkpoint's episode)
-        ends = [max(float(row["episode"]) for row in c) for c in curves]
-        wins = [[_window_mean(c, e - (k + 1) * WIDTH, e - k * WIDTH)
-                 for k in range(max(1, int(e // WIDTH)))] for c, e in zip(curves, ends)]
-        peak, last = [max(w) for w in wins], [w[0] for w in wins]
-        drops = [p - q for p, q in zip(peak, last)]
-        ent = [(_window_mean(c, 0, WIDTH, "entropy"), _window_mean(c, e - WIDTH, e, "entropy"))
-               for c, e in zip(curves, ends)]
+        peak, last, drops, ent = fall_stats(runs)
         drop_rows.append(
             f"| {cell.replace('_', ' ')} | {g} ({len(runs)}) | {fmt(peak)} | {fmt(last)} | "
             f"{' / '.join(f'{x:.0f}' for x in drops)} | {sum(x > 20 for x in drops)} | "
-            f"{sum(e[0] for e in ent) / len(ent):.2f} -> {sum(e[1] for e in ent) / len(ent):.2f} |")
+            f"{entropy_span(ent)} |")
 lines += ["", "## Where the curves fall at the end", "",
           "Every run trained in these counts (the table's seeds and the more ones): the mean eval "
           "reward of its best 2 000-episode window (10 evaluation points, 30 episodes) against "
@@ -191,6 +203,38 @@ lines += ["", "## Where the curves fall at the end", "",
           "first and last windows. A fall is noise below ~10 (a window is 30 episodes).", "",
           "| cell | method (runs) | best window | last window | fall per seed (in seed order) | "
           "falls > 20 | entropy, first -> last window |", "|---|---|---|---|---|---|---|", *drop_rows]
+# Diagnostics of a fall (not default changes): the same seeds as a "more seeds" group, one
+# setting changed (groups ``<algo>_fall_<what>_seed*_population``), judged on the windows and the
+# 300 held-out seeds; the 30 final seeds are reported, never tuned on
+diag_rows = []
+for cell in CELLS:
+    arms = groups_of(cell, "*_fall_*_seed*_population", "_seed")
+    for algo in sorted({g.split("_fall_")[0] for g in arms}):
+        control = sorted(Path(f"results/paper_{cell}").glob(
+            f"{algo}_lineage_counts_more_seed*_population"))
+        for name, runs in [("control (defaults)", control)] + [
+                (g.split("_fall_")[1], r) for g, r in arms.items() if g.startswith(algo + "_")]:
+            evals, curves, helds = read_runs(runs)
+            peak, last, drops, ent = fall_stats(runs)
+            held = (f"{fmt([h['reward'] for h in helds])} ({pct(helds)})"
+                    if len(helds) == len(runs) else "missing")
+            diag_rows.append(
+                f"| {cell.replace('_', ' ')} | {algo} | {name} | "
+                f"{' / '.join(str(e['seed']) for e in sorted(evals, key=lambda e: e['seed']))} | "
+                f"{fmt([_window_mean(c, 0, 4000) for c in curves])} | {fmt(peak)} | {fmt(last)} | "
+                f"{sum(x > 20 for x in drops)} | {entropy_span(ent)} | "
+                f"{sum(e['avg_speed'] for e in evals) / len(evals):.1f} | "
+                f"{fmt([e['reward'] for e in evals])} | {held} |")
+if diag_rows:
+    lines += ["", "## Diagnostics of a fall", "",
+              "One setting changed against the defaults, on the training seeds of the \"more "
+              "seeds\" group (the control row is that group). Not a default change: judged on "
+              "the curves and the 300 held-out seeds. Windows as above; speed: m/s on the 30 "
+              "final seeds. The exact commands: each run's command.txt.", "",
+              "| cell | method | setting | training seeds | 0-4 000 | best window | last window | "
+              "falls > 20 | entropy, first -> last window | m/s | final, 30 seeds | "
+              "300 held-out seeds (success) |", "|---|---|---|---|---|---|---|---|---|---|---|---|",
+              *diag_rows]
 Path("results/lineage_counts.md").write_text("\n".join(lines) + "\n")
 print("\n".join(lines))
 

@@ -299,11 +299,11 @@ def test_explained_variance_on_a_constructed_batch():
     assert explained_variance(value, target, torch.zeros_like(alive)) is None
 
 
-def test_critic_values_in_one_pass_are_torchrl_gaes_bit_for_bit():
+def test_critic_values_in_one_pass_are_torchrl_gaes():
     """``Algorithm.advantage`` runs the critic once over the batch (and again only on the steps
     whose next inputs are not the following step's: episode ends, the last step) and gives
     what TorchRL's GAE gives with the critic as its value network (two full passes): values,
-    next values, advantages and value targets equal bit for bit, across episode ends."""
+    next values, advantages and value targets, across episode ends."""
     from torchrl.collectors import Collector
     from torchrl.objectives.value import MultiAgentGAE
 
@@ -326,8 +326,8 @@ def test_critic_values_in_one_pass_are_torchrl_gaes_bit_for_bit():
         gae(ref)
     algo.advantage(new)
     for key in (LOSS_KEYS["value"], ("next", *LOSS_KEYS["value"]), LOSS_KEYS["advantage"],
-                LOSS_KEYS["value_target"]):
-        assert torch.equal(new[key], ref[key]), key
+                LOSS_KEYS["value_target"]):  # float rounding apart (the products' row blocks)
+        torch.testing.assert_close(new[key], ref[key], rtol=1e-5, atol=1e-6)
 
 
 def test_explained_variance_uses_the_values_before_the_update(batch):
@@ -407,3 +407,35 @@ def test_regional_env_when_the_override_also_asks_for_it():
         assert ("agents", "regional_reward") in env.reward_spec.keys(True, True)
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("name", ["maa2c", "mappo", "maacktr"])
+def test_update_is_the_plain_torchrl_update(name, batch):
+    """The update's shortcuts (one critic pass for GAE, the diagnostics and K-FAC's Fisher pass
+    on the loss's own forward, the critic's state product once per step) change the math in
+    nothing: in float64, from the same weights and generator state, two updates give the
+    weights and logs of the plain path (TorchRL's GAE with the critic as its value network,
+    separate forwards, the concatenated first layer: ``ldpd.bench.learner.plain_torchrl_path``)
+    to 1e-12; in float32 they differ by rounding only."""
+    from ldpd.bench.learner import plain_torchrl_path
+
+    double = batch.apply(lambda t: t.double() if t.is_floating_point() else t)
+    default = torch.get_default_dtype()
+    torch.set_default_dtype(torch.float64)
+    try:
+        plain, fast = plain_torchrl_path(build(name)), build(name)
+        start = {k: v.clone() for k, v in fast.actor.state_dict().items()}
+        logs = []
+        for algo in (plain, fast):
+            torch.manual_seed(5)
+            logs.append([algo.update(double.clone()) for _ in range(2)])
+    finally:
+        torch.set_default_dtype(default)
+    for a, b in zip(*logs):
+        assert a.keys() == b.keys()
+        assert all(a[k] == pytest.approx(b[k], rel=1e-9, abs=1e-12) for k in a)
+    for net in ("actor", "critic"):
+        a, b = getattr(plain, net).state_dict(), getattr(fast, net).state_dict()
+        assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-12
+    # the weights did move: the comparison is not between two untouched networks
+    assert max(float((v - start[k]).abs().max()) for k, v in fast.actor.state_dict().items()) > 1e-4

@@ -8,7 +8,7 @@ import os
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 from . import SECTIONS  # noqa: E402
-from . import env, train, batched, teacher, population  # noqa: E402,F401,I001  (each registers its sections, in this order)
+from . import env, train, learner, batched, teacher, population  # noqa: E402,F401,I001  (each registers its sections, in this order)
 
 
 def main(argv=None) -> None:

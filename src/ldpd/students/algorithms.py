@@ -122,7 +122,9 @@ class Algorithm:
                                           eps=c.rms_eps, alpha=c.rms_alpha),
         }
 
-    def optimise(self, mb: TensorDictBase, loss: torch.Tensor) -> None:
+    def optimise(self, mb: TensorDictBase, loss: torch.Tensor, seen: dict | None = None) -> None:
+        """One step on ``loss``; ``seen``: the networks' outputs in the loss's forward
+        (``_outputs_seen``), for an optimiser that needs more than the loss's gradient."""
         for opt in self.optimizers.values():
             opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -148,7 +150,9 @@ class Algorithm:
                 if vals.numel() > 1:
                     adv = torch.where(alive, (adv - vals.mean()) / (vals.std() + 1e-8), 0.0)
                     batch.set(LOSS_KEYS["advantage"], adv)
-        flat = batch.reshape(-1)
+        # Once GAE has run nothing reads the next step: left out of the minibatches, whose
+        # gather it dominated (~15 of 16 ms a permutation of an 800-step hard batch).
+        flat = batch.reshape(-1).exclude("next")
         logs: dict[str, list[float]] = {}
         step = 0
         for _ in range(epochs or self.cfg.epochs):
@@ -158,14 +162,14 @@ class Algorithm:
                 distil = kl_only_after is not None and step >= kl_only_after and kl_weight > 0
                 step += 1
                 if distil:  # the actor's KL to the teacher, nothing else
-                    with self._logits_seen() as seen:
+                    with self._outputs_seen() as seen:
                         kl = kl_to_teacher(self.actor, mb)
                     self._log_diagnostics(logs, mb, seen)
                     if kl is not None:  # None: no valid label here (fallbacks, late labels)
-                        self.optimise(mb, kl_weight * kl)
+                        self.optimise(mb, kl_weight * kl, seen)
                         logs.setdefault("loss_kl_teacher", []).append(float(kl.detach()))
                     continue
-                with self._logits_seen() as seen:
+                with self._outputs_seen() as seen:
                     out = self.loss_module(mb)
                 self._log_diagnostics(logs, mb, seen)  # before this step
                 loss = out["loss_objective"] + out["loss_critic"]
@@ -174,7 +178,7 @@ class Algorithm:
                 kl = kl_to_teacher(self.actor, mb) if kl_weight > 0 else None
                 if kl is not None:
                     loss = loss + kl_weight * kl
-                self.optimise(mb, loss)
+                self.optimise(mb, loss, seen)
                 for k in ("loss_objective", "loss_critic", "loss_entropy", "entropy"):
                     if k in out.keys():
                         logs.setdefault(k, []).append(float(out[k].detach()))
@@ -226,21 +230,33 @@ class Algorithm:
         return batch
 
     @contextmanager
-    def _logits_seen(self):
-        """The actor network's first output inside the block (the loss's own forward of the
-        minibatch, before its step), so the diagnostics need no forward of their own."""
-        seen: list[torch.Tensor] = []
-        net = actor_network(self.actor)
-        handle = net.register_forward_hook(
-            lambda m, i, o: seen.append(o.detach()) if not seen else None) if net else None
+    def _outputs_seen(self):
+        """The first output of the actor's network (``"logits"``) and of the critic's
+        (``"value"``) inside the block, graph included: the loss's own forward of the
+        minibatch, before its step. The diagnostics and K-FAC's Fisher pass reuse them instead
+        of running the networks again."""
+        seen: dict[str, torch.Tensor] = {}
+
+        def keep(key):
+            def hook(module, inputs, output):
+                seen.setdefault(key, output)  # returns None: the output itself is unchanged
+            return hook
+
+        handles = []
+        for key, net in (("logits", actor_network(self.actor)),
+                         ("value", getattr(self.critic, "module", None))):
+            if isinstance(net, nn.Module):
+                handles.append(net.register_forward_hook(keep(key)))
         try:
             yield seen
         finally:
-            if handle is not None:
-                handle.remove()
+            for h in handles:
+                h.remove()
 
-    def _log_diagnostics(self, logs: dict, mb: TensorDictBase, seen: list) -> None:
-        for k, v in self.policy_diagnostics(mb, seen[0] if seen else None).items():
+    def _log_diagnostics(self, logs: dict, mb: TensorDictBase, seen: dict) -> None:
+        logits = seen.get("logits")
+        for k, v in self.policy_diagnostics(
+                mb, None if logits is None else logits.detach()).items():
             logs.setdefault(k, []).append(v)
 
     @torch.no_grad()
@@ -312,24 +328,33 @@ class MAACKTR(MAA2C):
         return {"actor": KFACOptimizer(self.actor, **kw),
                 "critic": KFACOptimizer(self.critic, **kw)}
 
-    def optimise(self, mb: TensorDictBase, loss: torch.Tensor) -> None:
+    def optimise(self, mb: TensorDictBase, loss: torch.Tensor, seen: dict | None = None) -> None:
         actor_opt, critic_opt = self.optimizers["actor"], self.optimizers["critic"]
         alive = mb.get(ALIVE)
         if actor_opt.stats_due:
             # Sampled Fisher: actions drawn from the current policy; values plus unit noise.
-            td = mb.clone(False)
-            dist = self.actor.get_dist(td)
+            # On the loss's own forward when it ran both networks (its graph is kept for the
+            # loss's backward), else on a forward of their own: the same numbers either way.
+            seen = seen or {}
+            last = self.actor.module[-1]
+            if "logits" in seen and "value" in seen:
+                dist = last.get_dist(mb.select(*last.in_keys, strict=False)
+                                     .set(ACTOR_KEYS["logits"], seen["logits"]))
+                value = seen["value"].squeeze(-1)
+            else:
+                td = mb.clone(False)
+                dist = self.actor.get_dist(td)
+                value = self.critic(td).get(ACTOR_KEYS["value"]).squeeze(-1)
             sampled = dist.sample()
             logp = dist.log_prob(sampled)
             n = alive.sum().clamp_min(1)
             pg_fisher = -(torch.where(alive, logp, torch.zeros_like(logp))).sum() / n
-            value = self.critic(td).get(ACTOR_KEYS["value"]).squeeze(-1)
             noisy = value.detach() + torch.randn_like(value)
             vf_fisher = ((torch.where(alive, value - noisy, torch.zeros_like(value))) ** 2).sum() / n
             for opt in (actor_opt, critic_opt):
                 opt.zero_grad(set_to_none=True)
             with actor_opt.record_stats(mask=alive), critic_opt.record_stats(mask=alive):
-                (pg_fisher + vf_fisher).backward()
+                (pg_fisher + vf_fisher).backward(retain_graph=True)
         for opt in (actor_opt, critic_opt):
             opt.zero_grad(set_to_none=True)
         loss.backward()

@@ -8,6 +8,7 @@ inputs, which also keeps every layer a plain ``nn.Linear`` (K-FAC needs that).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from tensordict.nn import TensorDictModule
 from torch import nn
 from torchrl.modules import MaskedCategorical, ProbabilisticActor
@@ -50,9 +51,20 @@ class CentralCritic(nn.Module):
         self.net = mlp(state_shape[0] * state_shape[1] + obs_shape[0] * obs_shape[1], 1, hidden)
 
     def forward(self, state: torch.Tensor, obs: torch.Tensor) -> torch.Tensor:
-        n_agents = obs.shape[-3]
-        s = state.flatten(-2).unsqueeze(-2).expand(*obs.shape[:-3], n_agents, -1)
-        return self.net(torch.cat([s, obs.flatten(-2)], dim=-1))
+        s, o = state.flatten(-2), obs.flatten(-2)
+        first = self.net[0]
+        if first._forward_hooks or first._forward_pre_hooks:
+            # a hooked first layer (K-FAC's statistics read its input rows): the plain product
+            # on [state, obs] rows, one per agent slot
+            x = torch.cat([s.unsqueeze(-2).expand(*o.shape[:-1], -1), o], dim=-1)
+            return self.net(x)
+        # The same layer, W [s; o] = W_s s + W_o o: the state's part once per step instead of
+        # once per agent slot (the state is ~80% of the input on hard, 8 slots). Equal to the
+        # concatenated product up to float rounding.
+        n_s = s.shape[-1]
+        h = F.linear(o, first.weight[:, n_s:], first.bias) \
+            + F.linear(s, first.weight[:, :n_s]).unsqueeze(-2)
+        return self.net[1:](h)
 
 
 class UnmaskedCategorical(MaskedCategorical):

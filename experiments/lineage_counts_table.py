@@ -5,8 +5,9 @@ row; mean and 95% interval over the training seeds. Then the groups trained in M
 counts (``results/paper_<cell>/*_lineage_counts_seed*_population``, ``env.traffic=lineage``):
 early and late curve means, the final and 300 held-out seeds, next to the teacher on the same
 seeds (``results/lineage_counts/<cell>/expert_fast*``) and the paper's rows; where three more
-training seeds were trained, the six together; and where each group's curves fall at the end
-(its best 2 000-episode window against its last). Last,
+training seeds were trained, the six together; where each group's curves fall at the end
+(its best 2 000-episode window against its last); and the checks that change one thing against
+a more-seeds group (``<algo>_check_<what>_seed*``: a setting, or the code). Last,
 ``results/lineage/REPORT.md``: ``ldpd.report`` of those runs alone, with their cross-density
 evaluations and the teacher in the same counts, so the paper's tables and Fig. 4 in that
 protocol; and ``results/lineage/more_seeds/REPORT.md``, the same for the cells where three more
@@ -203,38 +204,43 @@ lines += ["", "## Where the curves fall at the end", "",
           "first and last windows. A fall is noise below ~10 (a window is 30 episodes).", "",
           "| cell | method (runs) | best window | last window | fall per seed (in seed order) | "
           "falls > 20 | entropy, first -> last window |", "|---|---|---|---|---|---|---|", *drop_rows]
-# Diagnostics of a fall (not default changes): the same seeds as a "more seeds" group, one
-# setting changed (groups ``<algo>_fall_<what>_seed*_population``), judged on the windows and the
-# 300 held-out seeds; the 30 final seeds are reported, never tuned on
-diag_rows = []
+# Checks against a "more seeds" group: its command and training seeds with one thing changed
+# (groups ``<algo>_check_<what>_seed*_population``: a setting, as diagnostics of MAPPO's fall
+# on s1 hard, or the code, as the learner of the twenty-fifth session). Not default changes:
+# judged on the curves and the 300 held-out seeds; the 30 final seeds are reported, never tuned on
+check_rows = []
 for cell in CELLS:
-    arms = groups_of(cell, "*_fall_*_seed*_population", "_seed")
-    for algo in sorted({g.split("_fall_")[0] for g in arms}):
+    arms = groups_of(cell, "*_check_*_seed*_population", "_seed")
+    for algo in sorted({g.split("_check_")[0] for g in arms}):
         control = sorted(Path(f"results/paper_{cell}").glob(
             f"{algo}_lineage_counts_more_seed*_population"))
-        for name, runs in [("control (defaults)", control)] + [
-                (g.split("_fall_")[1], r) for g, r in arms.items() if g.startswith(algo + "_")]:
+        for name, runs in [("control (the more-seeds group)", control)] + [
+                (g.split("_check_")[1], r) for g, r in arms.items()
+                if g.split("_check_")[0] == algo]:
             evals, curves, helds = read_runs(runs)
             peak, last, drops, ent = fall_stats(runs)
             held = (f"{fmt([h['reward'] for h in helds])} ({pct(helds)})"
                     if len(helds) == len(runs) else "missing")
-            diag_rows.append(
+            check_rows.append(
                 f"| {cell.replace('_', ' ')} | {algo} | {name} | "
                 f"{' / '.join(str(e['seed']) for e in sorted(evals, key=lambda e: e['seed']))} | "
                 f"{fmt([_window_mean(c, 0, 4000) for c in curves])} | {fmt(peak)} | {fmt(last)} | "
                 f"{sum(x > 20 for x in drops)} | {entropy_span(ent)} | "
                 f"{sum(e['avg_speed'] for e in evals) / len(evals):.1f} | "
                 f"{fmt([e['reward'] for e in evals])} | {held} |")
-if diag_rows:
-    lines += ["", "## Diagnostics of a fall", "",
-              "One setting changed against the defaults, on the training seeds of the \"more "
-              "seeds\" group (the control row is that group). Not a default change: judged on "
-              "the curves and the 300 held-out seeds. Windows as above; speed: m/s on the 30 "
-              "final seeds. The exact commands: each run's command.txt.", "",
-              "| cell | method | setting | training seeds | 0-4 000 | best window | last window | "
+if check_rows:
+    lines += ["", "## Checks against the more-seeds groups", "",
+              "A more-seeds group's command and training seeds with one thing changed (the "
+              "control row is that group; what changed: each run's command.txt): a setting "
+              "(`entropy03`: `algo.entropy_coeff=0.03`; `global_reward`: `algo.reward_type=global`; "
+              "`lr_half`: `algo.lr=2.5e-4 algo.critic_lr=2.5e-4`), as diagnostics of MAPPO's fall "
+              "on s1 hard, or the code (`new_learner`: the learner of commit cab2ff4, the same "
+              "math). Not default changes: judged on the curves and the 300 held-out seeds. "
+              "Windows as above; m/s on the 30 final seeds.", "",
+              "| cell | method | changed | training seeds | 0-4 000 | best window | last window | "
               "falls > 20 | entropy, first -> last window | m/s | final, 30 seeds | "
               "300 held-out seeds (success) |", "|---|---|---|---|---|---|---|---|---|---|---|---|",
-              *diag_rows]
+              *check_rows]
 Path("results/lineage_counts.md").write_text("\n".join(lines) + "\n")
 print("\n".join(lines))
 

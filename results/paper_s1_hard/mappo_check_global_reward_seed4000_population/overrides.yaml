@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=mappo
+- scenario=1
+- density=hard
+- seed=4000
+- env.traffic=lineage
+- algo.reward_type=global
+- train.progress=log

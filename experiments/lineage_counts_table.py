@@ -209,29 +209,39 @@ lines += ["", "## Where the curves fall at the end", "",
 # on s1 hard, or the code, as the learner of the twenty-fifth session). Not default changes:
 # judged on the curves and the 300 held-out seeds; the 30 final seeds are reported, never tuned on
 check_rows = []
+
+
+def seeds_of(runs) -> tuple:
+    return tuple(sorted(json.loads((r / "eval.json").read_text())["seed"] for r in runs))
+
+
 for cell in CELLS:
     arms = groups_of(cell, "*_check_*_seed*_population", "_seed")
     for algo in sorted({g.split("_check_")[0] for g in arms}):
-        control = sorted(Path(f"results/paper_{cell}").glob(
-            f"{algo}_lineage_counts_more_seed*_population"))
-        for name, runs in [("control (the more-seeds group)", control)] + [
-                (g.split("_check_")[1], r) for g, r in arms.items()
-                if g.split("_check_")[0] == algo]:
-            evals, curves, helds = read_runs(runs)
-            peak, last, drops, ent = fall_stats(runs)
-            held = (f"{fmt([h['reward'] for h in helds])} ({pct(helds)})"
-                    if len(helds) == len(runs) else "missing")
-            check_rows.append(
-                f"| {cell.replace('_', ' ')} | {algo} | {name} | "
-                f"{' / '.join(str(e['seed']) for e in sorted(evals, key=lambda e: e['seed']))} | "
-                f"{fmt([_window_mean(c, 0, 4000) for c in curves])} | {fmt(peak)} | {fmt(last)} | "
-                f"{sum(x > 20 for x in drops)} | {entropy_span(ent)} | "
-                f"{sum(e['avg_speed'] for e in evals) / len(evals):.1f} | "
-                f"{fmt([e['reward'] for e in evals])} | {held} |")
+        trained = [r for pat in ("_lineage_counts_seed", "_lineage_counts_more_seed")
+                   for r in sorted(Path(f"results/paper_{cell}").glob(f"{algo}{pat}*_population"))]
+        mine = {g.split("_check_")[1]: r for g, r in arms.items() if g.split("_check_")[0] == algo}
+        # one control row per set of training seeds: the defaults' runs with those seeds
+        for seeds in sorted({seeds_of(r) for r in mine.values()}):
+            control = [r for r in trained if seeds_of([r])[0] in seeds]
+            rows = [("control (defaults, the same seeds)", control)] + [
+                (name, r) for name, r in mine.items() if seeds_of(r) == seeds]
+            for name, runs in rows:
+                evals, curves, helds = read_runs(runs)
+                peak, last, drops, ent = fall_stats(runs)
+                held = (f"{fmt([h['reward'] for h in helds])} ({pct(helds)})"
+                        if len(helds) == len(runs) else "missing")
+                check_rows.append(
+                    f"| {cell.replace('_', ' ')} | {algo} | {name} | "
+                    f"{' / '.join(str(x) for x in seeds)} | "
+                    f"{fmt([_window_mean(c, 0, 4000) for c in curves])} | {fmt(peak)} | "
+                    f"{fmt(last)} | {sum(x > 20 for x in drops)} | {entropy_span(ent)} | "
+                    f"{sum(e['avg_speed'] for e in evals) / len(evals):.1f} | "
+                    f"{fmt([e['reward'] for e in evals])} | {held} |")
 if check_rows:
-    lines += ["", "## Checks against the more-seeds groups", "",
-              "A more-seeds group's command and training seeds with one thing changed (the "
-              "control row is that group; what changed: each run's command.txt): a setting "
+    lines += ["", "## Checks: one thing changed", "",
+              "A group's command and training seeds with one thing changed (the control row: the "
+              "defaults' runs with the same seeds; what changed: each run's command.txt): a setting "
               "(`entropy03`: `algo.entropy_coeff=0.03`; `global_reward`: `algo.reward_type=global`; "
               "`lr_half`: `algo.lr=2.5e-4 algo.critic_lr=2.5e-4`), as diagnostics of MAPPO's fall "
               "on s1 hard, or the code (`new_learner`: the learner of commit cab2ff4, the same "

@@ -204,7 +204,8 @@ class Algorithm:
         evaluates root and next in full): a step's next inputs are the following step's own
         wherever the episode goes on (the collector copies them over), so only the steps whose
         next inputs differ from the following step's (an episode's end, the batch's last step)
-        get a pass of their own, ~2% of the rows. The values are the same, row for row."""
+        get a pass of their own, ~2% of the rows. The values are the two-pass ones up to float
+        rounding (a product's rows can round differently in a batch of another size)."""
         keys, vkey = self.critic.in_keys, LOSS_KEYS["value"]
         names = [n for n in batch.names]
         t_dim = names.index("time") if "time" in names else batch.ndim - 1
@@ -214,9 +215,9 @@ class Algorithm:
         nxt = batch.get("next")
         value = self.critic(batch.select(*keys)).get(vkey)
         T = batch.shape[-1]
-        following = torch.zeros(batch.shape, dtype=torch.bool)  # next inputs == step t+1's
+        following = torch.zeros(batch.shape, dtype=torch.bool, device=value.device)
         if T > 1:
-            same = torch.ones(batch.shape[:-1] + (T - 1,), dtype=torch.bool)
+            same = torch.ones(batch.shape[:-1] + (T - 1,), dtype=torch.bool, device=value.device)
             for k in keys:
                 a, b = nxt.get(k).narrow(t_dim, 0, T - 1), batch.get(k).narrow(t_dim, 1, T - 1)
                 same &= (a == b).reshape(*same.shape, -1).all(-1)

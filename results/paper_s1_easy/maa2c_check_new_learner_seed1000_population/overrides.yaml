@@ -1,0 +1,7 @@
+- experiment=paper
+- algo=maa2c
+- scenario=1
+- density=easy
+- seed=1000
+- env.traffic=lineage
+- train.progress=log

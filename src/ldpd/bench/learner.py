@@ -26,7 +26,9 @@ from . import section
 
 
 def plain_torchrl_path(algo):
-    """``algo`` with the update's two shortcuts undone (the baseline of this section)."""
+    """``algo`` with the update's shortcuts undone (the baseline of this section): TorchRL's
+    two-pass GAE, no outputs of the loss's forward reused, the critic's concatenated product.
+    Leaving ``next`` out of the minibatches is in the shared loop and stays."""
     gae = MultiAgentGAE(gamma=algo.cfg.gamma, lmbda=algo.cfg.gae_lambda,
                         value_network=algo.critic, average_gae=False)
     gae.set_keys(**{k: LOSS_KEYS[k] for k in ("value", "reward", "done", "terminated",

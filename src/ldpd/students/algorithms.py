@@ -254,6 +254,13 @@ class Algorithm:
             for h in handles:
                 h.remove()
 
+    def dist_of(self, mb: TensorDictBase, logits: torch.Tensor):
+        """The actor's own distribution over ``logits`` for the rows of ``mb`` (its action mask
+        from ``mb``), without running the actor's network."""
+        head = self.actor.module[-1]
+        return head.get_dist(mb.select(*head.in_keys, strict=False)
+                             .set(ACTOR_KEYS["logits"], logits))
+
     def _log_diagnostics(self, logs: dict, mb: TensorDictBase, seen: dict) -> None:
         logits = seen.get("logits")
         for k, v in self.policy_diagnostics(
@@ -271,12 +278,8 @@ class Algorithm:
         alive = mb.get(ALIVE)
         if not alive.any():
             return {}
-        if logits is None:
-            dist = self.actor.get_dist(mb.clone(False))
-        else:  # the actor's own distribution over these logits (its mask from mb)
-            dist = self.actor.module[-1].get_dist(
-                mb.select(*self.actor.module[-1].in_keys, strict=False)
-                  .set(ACTOR_KEYS["logits"], logits))
+        dist = self.actor.get_dist(mb.clone(False)) if logits is None \
+            else self.dist_of(mb, logits)
         new_logp = dist.log_prob(mb.get(ACTOR_KEYS["action"]))
         logratio = (new_logp - mb.get(ACTOR_KEYS["log_prob"]))[alive]
         ratio = logratio.exp()
@@ -337,10 +340,8 @@ class MAACKTR(MAA2C):
             # On the loss's own forward when it ran both networks (its graph is kept for the
             # loss's backward), else on a forward of their own: the same numbers either way.
             seen = seen or {}
-            last = self.actor.module[-1]
             if "logits" in seen and "value" in seen:
-                dist = last.get_dist(mb.select(*last.in_keys, strict=False)
-                                     .set(ACTOR_KEYS["logits"], seen["logits"]))
+                dist = self.dist_of(mb, seen["logits"])
                 value = seen["value"].squeeze(-1)
             else:
                 td = mb.clone(False)

@@ -7,7 +7,7 @@ early and late curve means, the final and 300 held-out seeds, next to the teache
 seeds (``results/lineage_counts/<cell>/expert_fast*``) and the paper's rows; where three more
 training seeds were trained, the six together; where each group's curves fall at the end
 (its best 2 000-episode window against its last); and the checks that change one thing against
-a more-seeds group (``<algo>_check_<what>_seed*``: a setting, or the code). Last,
+a more-seeds group (``<algo>_recheck_<what>_seed*``: a setting, or the code). Last,
 ``results/lineage/REPORT.md``: ``ldpd.report`` of those runs alone, with their cross-density
 evaluations and the teacher in the same counts, so the paper's tables and Fig. 4 in that
 protocol; and ``results/lineage/more_seeds/REPORT.md``, the same for the cells where three more
@@ -204,10 +204,12 @@ lines += ["", "## Where the curves fall at the end", "",
           "first and last windows. A fall is noise below ~10 (a window is 30 episodes).", "",
           "| cell | method (runs) | best window | last window | fall per seed (in seed order) | "
           "falls > 20 | entropy, first -> last window |", "|---|---|---|---|---|---|---|", *drop_rows]
-# Checks against a "more seeds" group: its command and training seeds with one thing changed
-# (groups ``<algo>_check_<what>_seed*_population``: a setting, as diagnostics of MAPPO's fall
-# on s1 hard, or the code, as the learner of the twenty-fifth session). Not default changes:
-# judged on the curves and the 300 held-out seeds; the 30 final seeds are reported, never tuned on
+# Checks: a group's command and training seeds with one thing changed (groups
+# ``<algo>_recheck_<what>_seed*_population``): a setting, as diagnostics of MAPPO's fall on s1
+# hard, or the code, as the learner of the twenty-fifth session. Not default changes: judged on
+# the curves and the 300 held-out seeds; the 30 final seeds are reported, never tuned on.
+# "recheck" sorts after "lineage_counts": ldpd.report keeps a seed's first run in path order,
+# so a run made again with the same command does not replace the original there.
 check_rows = []
 
 
@@ -216,11 +218,11 @@ def seeds_of(runs) -> tuple:
 
 
 for cell in CELLS:
-    arms = groups_of(cell, "*_check_*_seed*_population", "_seed")
-    for algo in sorted({g.split("_check_")[0] for g in arms}):
+    arms = groups_of(cell, "*_recheck_*_seed*_population", "_seed")
+    for algo in sorted({g.split("_recheck_")[0] for g in arms}):
         trained = [r for pat in ("_lineage_counts_seed", "_lineage_counts_more_seed")
                    for r in sorted(Path(f"results/paper_{cell}").glob(f"{algo}{pat}*_population"))]
-        mine = {g.split("_check_")[1]: r for g, r in arms.items() if g.split("_check_")[0] == algo}
+        mine = {g.split("_recheck_")[1]: r for g, r in arms.items() if g.split("_recheck_")[0] == algo}
         # one control row per set of training seeds: the defaults' runs with those seeds
         for seeds in sorted({seeds_of(r) for r in mine.values()}):
             control = [r for r in trained if seeds_of([r])[0] in seeds]

@@ -1,0 +1,8 @@
+- experiment=paper
+- algo=mappo
+- scenario=1
+- density=hard
+- seed=2021
+- env.traffic=lineage
+- algo.entropy_coeff=0.03
+- train.progress=log

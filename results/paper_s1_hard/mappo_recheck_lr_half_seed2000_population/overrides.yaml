@@ -1,0 +1,9 @@
+- experiment=paper
+- algo=mappo
+- scenario=1
+- density=hard
+- seed=2000
+- env.traffic=lineage
+- algo.lr=0.00025
+- algo.critic_lr=0.00025
+- train.progress=log

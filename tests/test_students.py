@@ -409,8 +409,21 @@ def test_regional_env_when_the_override_also_asks_for_it():
         env.close()
 
 
-@pytest.mark.parametrize("name", ["maa2c", "mappo", "maacktr"])
-def test_update_is_the_plain_torchrl_update(name, batch):
+def with_teacher_labels(td):
+    """``td`` with the teacher's advice on every alive slot (IDLE, smoothed by 0.01)."""
+    td = td.clone()
+    mask = td["agents", "action_mask"].reshape(-1, 5).numpy()
+    n = mask.shape[0]
+    td["agents", "teacher_probs"] = torch.from_numpy(teacher_probs(
+        np.ones(n, dtype=np.int64), mask, np.ones(n, dtype=bool), 0.01)).reshape(
+        *td["agents", "action_mask"].shape).to(td["agents", "observation"].dtype)
+    td["agents", "teacher_valid"] = td["agents", "alive"].clone()
+    return td
+
+
+@pytest.mark.parametrize("name,taught", [("maa2c", False), ("mappo", False),
+                                         ("maacktr", False), ("maa2c", True)])
+def test_update_is_the_plain_torchrl_update(name, taught, batch):
     """The update's shortcuts (one critic pass for GAE, the diagnostics and K-FAC's Fisher pass
     on the loss's own forward, the critic's state product once per step) change the math in
     nothing: in float64, from the same weights and generator state, two updates give the
@@ -420,6 +433,10 @@ def test_update_is_the_plain_torchrl_update(name, batch):
     from ldpd.bench.learner import plain_torchrl_path
 
     double = batch.apply(lambda t: t.double() if t.is_floating_point() else t)
+    # taught: LDPD's teaching update (the loss plus lambda * KL, then KL-only steps)
+    kw = dict(kl_weight=1.0, epochs=3, minibatches=1, kl_only_after=1) if taught else {}
+    if taught:
+        double = with_teacher_labels(double)
     default = torch.get_default_dtype()
     torch.set_default_dtype(torch.float64)
     try:
@@ -428,7 +445,7 @@ def test_update_is_the_plain_torchrl_update(name, batch):
         logs = []
         for algo in (plain, fast):
             torch.manual_seed(5)
-            logs.append([algo.update(double.clone()) for _ in range(2)])
+            logs.append([algo.update(double.clone(), **kw) for _ in range(2)])
     finally:
         torch.set_default_dtype(default)
     for a, b in zip(*logs):
@@ -439,3 +456,21 @@ def test_update_is_the_plain_torchrl_update(name, batch):
         assert max(float((a[k] - b[k]).abs().max()) for k in a) < 1e-12
     # the weights did move: the comparison is not between two untouched networks
     assert max(float((v - start[k]).abs().max()) for k, v in fast.actor.state_dict().items()) > 1e-4
+
+
+@pytest.mark.parametrize("name,taught,actor_calls,critic_calls", [
+    ("maa2c", False, 1, 3), ("maacktr", False, 1, 3), ("mappo", False, 4, 6),
+    ("maa2c", True, 1, 3)])
+def test_an_update_runs_each_network_only_where_it_must(name, taught, actor_calls,
+                                                        critic_calls, batch):
+    """The shortcuts are taken, not just harmless: per step the actor runs once (the loss's
+    forward; the diagnostics, K-FAC's Fisher and the teacher's KL reuse its logits) and the
+    critic once, plus two calls for GAE (the batch, then the steps whose next inputs are
+    their own). MAPPO: 4 epochs."""
+    algo = build(name)
+    calls = {"actor": 0, "critic": 0}
+    for key, net in (("actor", algo.actor.module[0].module), ("critic", algo.critic.module)):
+        net.register_forward_hook(lambda m, i, o, key=key: calls.__setitem__(key, calls[key] + 1))
+    td = with_teacher_labels(batch) if taught else batch.clone()
+    algo.update(td, kl_weight=1.0 if taught else 0.0)
+    assert calls == {"actor": actor_calls, "critic": critic_calls}

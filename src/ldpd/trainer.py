@@ -39,8 +39,8 @@ from ldpd.loggers import CSVLogger, Loggers, WandbLogger
 from ldpd.record import RunRecorder
 from ldpd.students.algorithms import make_algorithm
 from ldpd.students.distill import kl_weight
-from ldpd.students.networks import (StackedActors, make_actor, make_critic, masks_actions,
-                                    policy_mask)
+from ldpd.students.networks import (StackedActors, actor_network, make_actor, make_critic,
+                                    masks_actions, policy_mask)
 from ldpd.teacher.teacher import make_safety_checker
 from ldpd.teacher.transform import TeacherExecutor, make_teacher
 from ldpd.vocab import (ACTION, ACTION_LOG_PROB, ACTION_MASK, ALIVE, DONE, EPISODE, LOGITS,
@@ -633,7 +633,7 @@ class PopulationPolicy(TensorDictModuleBase):
         self.masked = [masks_actions(a if a is not None else p)  # algo.action_masking per run
                        for a, p in zip(actors, self.policies)]
         self.executors = [p for p in self.policies if isinstance(p, TeacherExecutor)]
-        nets = [a.module[0].module if a is not None else None for a in actors]
+        nets = [actor_network(a) if a is not None else None for a in actors]
         on_cpu = all(t.device.type == "cpu" for t in trainers)
         self.stacked = StackedActors(nets) if on_cpu and StackedActors.compatible(nets) else None
 
@@ -653,7 +653,7 @@ class PopulationPolicy(TensorDictModuleBase):
                 if sampling and isinstance(policy, ProbabilisticActor):
                     # the actor's own computation without its tensordict plumbing (~1 ms a
                     # call): the same logits, the same draw from the same stream, bit for bit
-                    logits = policy.module[0].module(obs[sl])
+                    logits = actor_network(policy)(obs[sl])
                     dist = MaskedCategorical(logits=logits,
                                              mask=policy_mask(mask[sl], self.masked[k]))
                     action = dist.sample()

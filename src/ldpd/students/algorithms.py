@@ -175,7 +175,8 @@ class Algorithm:
                 loss = out["loss_objective"] + out["loss_critic"]
                 if "loss_entropy" in out.keys():
                     loss = loss + out["loss_entropy"]
-                kl = kl_to_teacher(self.actor, mb) if kl_weight > 0 else None
+                kl = None if kl_weight <= 0 else kl_to_teacher(  # on the loss's own logits
+                    self.actor, mb, self.dist_of(mb, seen["logits"]) if "logits" in seen else None)
                 if kl is not None:
                     loss = loss + kl_weight * kl
                 self.optimise(mb, loss, seen)

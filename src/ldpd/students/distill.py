@@ -24,14 +24,17 @@ def kl_divergence(teacher_probs: torch.Tensor, student_logp: torch.Tensor) -> to
     return terms.sum(-1)
 
 
-def kl_to_teacher(actor, td: TensorDictBase) -> torch.Tensor | None:
-    """Mean KL(teacher || student) over alive slots with a valid teacher answer, or None."""
+def kl_to_teacher(actor, td: TensorDictBase, dist=None) -> torch.Tensor | None:
+    """Mean KL(teacher || student) over alive slots with a valid teacher answer, or None.
+    ``dist``: the student's distribution on ``td`` where a forward already made it (the
+    loss's), else the actor runs."""
     if TEACHER_PROBS not in td.keys(True):
         return None
     valid = td.get(TEACHER_VALID) & td.get(ALIVE)
     if not valid.any():
         return None
-    dist = actor.get_dist(td.clone(False))
+    if dist is None:
+        dist = actor.get_dist(td.clone(False))
     logp = torch.log_softmax(dist.logits, dim=-1)
     kl = kl_divergence(td.get(TEACHER_PROBS), logp)
     return kl[valid].mean()

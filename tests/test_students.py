@@ -353,13 +353,7 @@ def test_extra_teaching_steps_distil_only_with_kl(batch):
     lambda * KL. So the critic moves once (as in a plain one-step update from the same start),
     the actor moves on towards the teacher (IDLE on every valid slot here), and the KL ends
     lower than after the one step."""
-    td = batch.clone()
-    mask = td["agents", "action_mask"].reshape(-1, 5).numpy()
-    n = mask.shape[0]
-    td["agents", "teacher_probs"] = torch.from_numpy(teacher_probs(
-        np.ones(n, dtype=np.int64), mask, np.ones(n, dtype=bool), 0.01)).reshape(
-        *td["agents", "action_mask"].shape)
-    td["agents", "teacher_valid"] = td["agents", "alive"].clone()
+    td = with_teacher_labels(batch)
     one, distil = build("maa2c"), build("maa2c")
     torch.manual_seed(5)
     one.update(td.clone(), kl_weight=1.0, epochs=1, minibatches=1)
